@@ -1,0 +1,1 @@
+"""The `immp` command's core verbs, one module each, each with `register(subparsers)`."""

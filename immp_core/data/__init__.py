@@ -1,0 +1,1 @@
+"""Trajectory data: readers -> tracks -> samples -> domains."""

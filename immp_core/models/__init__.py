@@ -1,0 +1,1 @@
+"""Planner backbones, one file each, registered by name."""

@@ -1,0 +1,63 @@
+"""The contract every planner backbone fulfils: config, forward, loss, module groups."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import asdict
+from enum import Enum
+from typing import Any, ClassVar
+
+import torch
+from torch import nn
+
+from immp_core.data.batch import Batch
+
+
+class ModuleGroup(str, Enum):
+    """The paper's parameter partition: ego history, surrounding agents, interaction, else."""
+
+    EGO = "ego"
+    SURR = "surr"
+    INTER = "inter"
+    ELSE = "else"
+
+
+class Planner(nn.Module, ABC):
+    """A planner maps a Batch to a 12-step ego plan in the ego frame.
+
+    Subclasses set `architecture` (the registry name) and `config_class` (a dataclass),
+    build their modules from `self.config`, and declare `module_group` for every
+    parameter name. Training may run in `stages` (e.g. a forecaster before the planner);
+    `stage_parameters(stage)` names what trains in each, and `loss(batch, stage)` is
+    the stage's objective. The last stage's loss is L_total, the loss IMMP merges with.
+    """
+
+    architecture: ClassVar[str]
+    config_class: ClassVar[type]
+    stages: ClassVar[tuple[str, ...]] = ("planner",)
+
+    def __init__(self, config: Any) -> None:
+        super().__init__()
+        self.config = config
+
+    @abstractmethod
+    def forward(self, batch: Batch) -> torch.Tensor:
+        """(B, 12, 2) plan in the ego frame."""
+
+    @abstractmethod
+    def loss(self, batch: Batch, stage: str) -> torch.Tensor:
+        """Scalar training objective of `stage`."""
+
+    @abstractmethod
+    def module_group(self, parameter_name: str) -> ModuleGroup:
+        """The group of one parameter (every parameter is in exactly one group)."""
+
+    def stage_parameters(self, stage: str) -> list[str]:
+        """Names of the parameters trained in `stage` (default: all)."""
+        return [name for name, _ in self.named_parameters()]
+
+    def module_groups(self) -> dict[str, ModuleGroup]:
+        return {name: self.module_group(name) for name, _ in self.named_parameters()}
+
+    def config_dict(self) -> dict[str, Any]:
+        return asdict(self.config)

@@ -88,4 +88,4 @@ def iterate_batches(
     if shuffle:
         (generator or np.random.default_rng(0)).shuffle(order)
     for lo in range(0, len(order), batch_size):
-        yield collate(samples, order[lo:lo + batch_size], max_neighbors=max_neighbors)
+        yield collate(samples, order[lo : lo + batch_size], max_neighbors=max_neighbors)

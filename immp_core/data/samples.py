@@ -62,14 +62,18 @@ class SampleSet:
         ).astype(np.int64)
         offsets = np.concatenate([[0], np.cumsum(stops - starts)]).astype(np.int64)
         return SampleSet(
-            ego_past=self.ego_past[indices], ego_past_mask=self.ego_past_mask[indices],
-            ego_future=self.ego_future[indices], origin=self.origin[indices],
-            heading=self.heading[indices], neighbor_offsets=offsets,
+            ego_past=self.ego_past[indices],
+            ego_past_mask=self.ego_past_mask[indices],
+            ego_future=self.ego_future[indices],
+            origin=self.origin[indices],
+            heading=self.heading[indices],
+            neighbor_offsets=offsets,
             neighbor_past=self.neighbor_past[rows],
             neighbor_past_mask=self.neighbor_past_mask[rows],
             neighbor_future=self.neighbor_future[rows],
             neighbor_future_mask=self.neighbor_future_mask[rows],
-            recording=self.recording[indices], ego_id=self.ego_id[indices],
+            recording=self.recording[indices],
+            ego_id=self.ego_id[indices],
             start_step=self.start_step[indices],
         )
 
@@ -128,8 +132,8 @@ def build_samples(recordings: Sequence[GridTracks], stride: int = 1) -> SampleSe
     counts: list[np.ndarray] = []
     for rec_index, rec in enumerate(recordings):
         for start in range(0, rec.num_steps - window + 1, stride):
-            present = rec.present[start:start + window]
-            pos = rec.positions[start:start + window]
+            present = rec.present[start : start + window]
+            pos = rec.positions[start : start + window]
             candidates = rec.is_robot if rec.is_robot.any() else np.ones_like(rec.is_robot)
             eligible = (
                 candidates
@@ -146,7 +150,7 @@ def build_samples(recordings: Sequence[GridTracks], stride: int = 1) -> SampleSe
             origin, heading = ego_frame(ego_past_world, ego_mask)
             for k, ego in enumerate(egos):
                 others = observed[observed != ego]
-                o, h = origin[k:k + 1], heading[k:k + 1]
+                o, h = origin[k : k + 1], heading[k : k + 1]
                 world = np.swapaxes(pos[:, others], 0, 1)  # (K, 20, 2)
                 local = to_local(world[None], o, h)[0] if len(others) else world
                 mask = present[:, others].T

@@ -39,8 +39,12 @@ class Tracks:
     def select(self, keep: np.ndarray) -> Tracks:
         """The rows where `keep` is true, same robots and source."""
         return Tracks(
-            self.agent_id[keep], self.t[keep], self.x[keep], self.y[keep],
-            self.robot_ids, self.source,
+            self.agent_id[keep],
+            self.t[keep],
+            self.x[keep],
+            self.y[keep],
+            self.robot_ids,
+            self.source,
         )
 
 
@@ -63,8 +67,13 @@ class GridTracks:
     def slice_steps(self, start: int, stop: int) -> GridTracks:
         """Steps [start, stop) as their own recording (used for time splits)."""
         return GridTracks(
-            self.positions[start:stop], self.present[start:stop], self.agent_ids,
-            self.is_robot, self.t0 + start * self.step, self.step, self.source,
+            self.positions[start:stop],
+            self.present[start:stop],
+            self.agent_ids,
+            self.is_robot,
+            self.t0 + start * self.step,
+            self.step,
+            self.source,
         )
 
 

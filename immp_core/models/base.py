@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import asdict
-from enum import Enum
+from enum import StrEnum
 from typing import Any, ClassVar
 
 import torch
@@ -13,7 +13,7 @@ from torch import nn
 from immp_core.data.batch import Batch
 
 
-class ModuleGroup(str, Enum):
+class ModuleGroup(StrEnum):
     """The paper's parameter partition: ego history, surrounding agents, interaction, else."""
 
     EGO = "ego"

@@ -47,3 +47,15 @@ class IncompatibleCheckpointsError(ImmpError):
     """Checkpoints that cannot be merged together (different theta_0 or architecture)."""
 
     code = "incompatible_checkpoints"
+
+
+class InvalidParameterError(ImmpError):
+    """A parameter value outside what its method or command accepts."""
+
+    code = "invalid_parameter"
+
+
+class OperationCancelledError(ImmpError):
+    """Work stopped between steps because its caller asked it to (a cancelled job)."""
+
+    code = "cancelled"

@@ -1,0 +1,1 @@
+"""The IMMP model-zoo service: a REST layer over `immp_core` (the core never imports it)."""

@@ -1,0 +1,78 @@
+"""Service settings from `IMMP_*` environment variables, built by the app factory."""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from pathlib import Path
+from urllib.parse import urlsplit
+
+from pydantic import Field, SecretStr, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from service.errors import InsecureSettingsError
+
+# Secrets that ship in examples and compose files; production must replace them.
+PLACEHOLDER_SECRETS = frozenset(
+    {"", "changeme", "change-me", "password", "secret", "immp", "postgres", "admin", "example"}
+)
+MIN_PRODUCTION_TOKEN_LENGTH = 32
+
+
+class Mode(StrEnum):
+    DEV = "dev"
+    PRODUCTION = "production"
+
+
+class Settings(BaseSettings):
+    """Where the service keeps its data and how much it accepts.
+
+    `database_url` and `blob_url` default to a SQLite file and a blob folder inside
+    `data_dir`, so `immp serve --data-dir DIR` needs nothing else.
+    """
+
+    model_config = SettingsConfigDict(env_prefix="IMMP_", extra="ignore")
+
+    data_dir: Path = Path(".immp")
+    database_url: str | None = None
+    blob_url: str | None = None
+    max_upload_bytes: int = Field(default=64 * 1024 * 1024, gt=0)
+    mode: Mode = Mode.DEV
+    # An admin token accepted from the environment (compose files, first boot); stored hashed.
+    bootstrap_admin_token: SecretStr | None = None
+
+    @model_validator(mode="after")
+    def _fill_defaults(self) -> Settings:
+        data_dir = self.data_dir.expanduser().absolute()
+        self.data_dir = data_dir
+        if self.database_url is None:
+            self.database_url = f"sqlite:///{data_dir / 'immp.db'}"
+        if self.blob_url is None:
+            self.blob_url = f"file://{data_dir / 'blobs'}"
+        return self
+
+    @property
+    def db_url(self) -> str:
+        assert self.database_url is not None  # filled by the validator
+        return self.database_url
+
+    @property
+    def blobs_url(self) -> str:
+        assert self.blob_url is not None  # filled by the validator
+        return self.blob_url
+
+    def check_production(self) -> None:
+        """In production mode, refuse the placeholder secrets of examples and compose files."""
+        if self.mode is not Mode.PRODUCTION:
+            return
+        password = urlsplit(self.db_url).password
+        if password is not None and password.lower() in PLACEHOLDER_SECRETS:
+            raise InsecureSettingsError(
+                "IMMP_DATABASE_URL uses a placeholder password; set a real one in production"
+            )
+        if self.bootstrap_admin_token is not None:
+            token = self.bootstrap_admin_token.get_secret_value()
+            if token.lower() in PLACEHOLDER_SECRETS or len(token) < MIN_PRODUCTION_TOKEN_LENGTH:
+                raise InsecureSettingsError(
+                    "IMMP_BOOTSTRAP_ADMIN_TOKEN is a placeholder or shorter than "
+                    f"{MIN_PRODUCTION_TOKEN_LENGTH} characters; use `immp token create --admin`"
+                )

@@ -1,0 +1,1 @@
+"""Storage behind interfaces: a metadata store and a blob store, each picked by URL scheme."""

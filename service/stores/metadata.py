@@ -1,0 +1,129 @@
+"""The metadata store interface; `metadata_store_for_url` picks an implementation by scheme."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Any
+
+from pydantic import BaseModel, Field
+
+from service.stores.records import (
+    CheckpointRecord,
+    DatasetRecord,
+    JobStatus,
+    MergeJobRecord,
+    ModelRecord,
+    NewCheckpoint,
+    NewDataset,
+    NewModel,
+    Page,
+    Role,
+    TokenRecord,
+)
+
+# Pool listings sort by one of these columns, descending with a leading '-'.
+CHECKPOINT_SORT_KEYS = ("created_at", "epoch", "domain", "selection", "size")
+MAX_PAGE_SIZE = 200
+
+
+class CheckpointQuery(BaseModel):
+    architecture: str | None = None
+    domain: str | None = None
+    selection: str | None = None
+    theta0_sha256: str | None = None
+    sort: str = "created_at"
+    limit: int = Field(default=50, ge=1, le=MAX_PAGE_SIZE)
+    cursor: str | None = None
+
+
+class MetadataStore(ABC):
+    """Registry rows: checkpoints, datasets, merge jobs, merged models and API tokens.
+
+    Every method runs in its own transaction and returns records, so callers (routes,
+    background jobs in other processes) never share a session or see an ORM row.
+    """
+
+    # schema and health
+    @abstractmethod
+    def verify_schema(self) -> None:
+        """Raise SchemaOutOfDateError (naming the upgrade command) unless the schema is at head."""
+
+    @abstractmethod
+    def ping(self) -> None:
+        """Raise if the database cannot be reached."""
+
+    # checkpoints
+    @abstractmethod
+    def add_checkpoint(self, new: NewCheckpoint) -> tuple[CheckpointRecord, bool]:
+        """Insert; on an existing sha256 return that row. The flag says whether it is new."""
+
+    @abstractmethod
+    def get_checkpoint(self, checkpoint_id: str) -> CheckpointRecord:
+        """The row, or NotFoundError with code `checkpoint_not_found`."""
+
+    @abstractmethod
+    def find_checkpoint(self, sha256: str) -> CheckpointRecord | None: ...
+
+    @abstractmethod
+    def list_checkpoints(self, query: CheckpointQuery) -> Page[CheckpointRecord]: ...
+
+    @abstractmethod
+    def delete_checkpoint(self, checkpoint_id: str) -> CheckpointRecord:
+        """Delete and return the row; ConflictError `checkpoint_in_use` if anything needs it."""
+
+    # datasets
+    @abstractmethod
+    def add_dataset(self, new: NewDataset) -> DatasetRecord: ...
+
+    @abstractmethod
+    def get_dataset(self, dataset_id: str) -> DatasetRecord:
+        """The row, or NotFoundError with code `dataset_not_found`."""
+
+    # merge jobs and merged models
+    @abstractmethod
+    def add_job(self, request: dict[str, Any]) -> MergeJobRecord:
+        """A new job in status `queued`."""
+
+    @abstractmethod
+    def get_job(self, job_id: str) -> MergeJobRecord:
+        """The row, or NotFoundError with code `job_not_found`."""
+
+    @abstractmethod
+    def update_job(self, job_id: str, **changes: Any) -> MergeJobRecord:
+        """Set the given MergeJobRecord fields (except id) and return the row."""
+
+    @abstractmethod
+    def list_jobs(
+        self, statuses: list[JobStatus] | None = None, limit: int = 50, cursor: str | None = None
+    ) -> Page[MergeJobRecord]:
+        """Jobs oldest first, optionally only those in `statuses`."""
+
+    @abstractmethod
+    def add_model(self, new: NewModel) -> ModelRecord: ...
+
+    @abstractmethod
+    def get_model(self, model_id: str) -> ModelRecord:
+        """The row, or NotFoundError with code `model_not_found`."""
+
+    # tokens
+    @abstractmethod
+    def add_token(self, name: str, role: Role, secret_sha256: str) -> TokenRecord: ...
+
+    @abstractmethod
+    def find_token(self, secret_sha256: str) -> TokenRecord | None:
+        """The token with this hash, revoked or not."""
+
+    @abstractmethod
+    def revoke_token(self, token_id: str) -> TokenRecord: ...
+
+    # blob bookkeeping
+    @abstractmethod
+    def referenced_blob_keys(self) -> set[str]:
+        """Every blob key a row points at (the startup sweep deletes all other blobs)."""
+
+
+def metadata_store_for_url(url: str) -> MetadataStore:
+    """The store for a database URL: every SQLAlchemy URL (sqlite, postgresql+psycopg, ...)."""
+    from service.stores.sql import SqlMetadataStore
+
+    return SqlMetadataStore.from_url(url)

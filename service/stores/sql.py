@@ -1,0 +1,368 @@
+"""The SQLAlchemy metadata store: SQLite by default, any SQLAlchemy URL (PostgreSQL) works."""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import json
+import secrets
+from collections.abc import Iterator
+from contextlib import contextmanager
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import ColumnElement, Engine, create_engine, event, func, select, tuple_
+from sqlalchemy.engine import make_url
+from sqlalchemy.exc import ArgumentError, IntegrityError
+from sqlalchemy.orm import Session, sessionmaker
+
+from service.errors import ConflictError, InvalidInputError, NotFoundError
+from service.stores.metadata import CHECKPOINT_SORT_KEYS, CheckpointQuery, MetadataStore
+from service.stores.orm import (
+    CheckpointRow,
+    DatasetRow,
+    MergeJobRow,
+    ModelRow,
+    TokenRow,
+    utcnow,
+)
+from service.stores.records import (
+    CheckpointRecord,
+    DatasetRecord,
+    JobStatus,
+    MergeJobRecord,
+    ModelRecord,
+    NewCheckpoint,
+    NewDataset,
+    NewModel,
+    Page,
+    Role,
+    TokenRecord,
+)
+
+SQLITE_BUSY_TIMEOUT_MS = 10_000
+# Nullable sort columns compare through this, so keyset cursors never meet NULL.
+NO_EPOCH = -1
+FOREIGN_CURSOR = "cursor is not one this service issued"
+
+
+def create_sql_engine(url: str) -> Engine:
+    """An engine for `url`; SQLite files get WAL, a busy timeout and foreign keys."""
+    try:
+        parsed = make_url(url)
+    except ArgumentError as exc:
+        raise InvalidInputError(f"not a database URL: {url!r}", code="invalid_settings") from exc
+    if parsed.get_backend_name() != "sqlite":
+        return create_engine(parsed, pool_pre_ping=True)
+    if parsed.database and parsed.database != ":memory:":
+        Path(parsed.database).parent.mkdir(parents=True, exist_ok=True)
+    engine = create_engine(parsed)
+
+    @event.listens_for(engine, "connect")
+    def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
+        cursor = dbapi_connection.cursor()
+        cursor.execute("PRAGMA journal_mode=WAL")
+        cursor.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
+        cursor.execute("PRAGMA foreign_keys=ON")
+        cursor.close()
+
+    return engine
+
+
+def new_id(prefix: str) -> str:
+    """A random id whose prefix says what it names (`ck_`, `ds_`, `job_`, `mdl_`, `tok_`)."""
+    return f"{prefix}{secrets.token_hex(12)}"
+
+
+def _encode_cursor(sort: str, value: Any, row_id: str) -> str:
+    raw = json.dumps([sort, value, row_id], separators=(",", ":")).encode()
+    return base64.urlsafe_b64encode(raw).decode().rstrip("=")
+
+
+def _decode_cursor(cursor: str, sort: str) -> tuple[Any, str]:
+    try:
+        raw = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4))
+        cursor_sort, value, row_id = json.loads(raw)
+    except (binascii.Error, ValueError, TypeError) as exc:
+        raise InvalidInputError(
+            "cursor is not one this service issued", code="invalid_cursor"
+        ) from exc
+    if cursor_sort != sort or not isinstance(row_id, str):
+        raise InvalidInputError(
+            f"cursor belongs to sort '{cursor_sort}', not '{sort}'", code="invalid_cursor"
+        )
+    return value, row_id
+
+
+def _checkpoint_record(row: CheckpointRow) -> CheckpointRecord:
+    return CheckpointRecord.model_validate(row, from_attributes=True)
+
+
+def _job_record(row: MergeJobRow) -> MergeJobRecord:
+    return MergeJobRecord.model_validate(row, from_attributes=True)
+
+
+class SqlMetadataStore(MetadataStore):
+    def __init__(self, engine: Engine) -> None:
+        self.engine = engine
+        self._sessions = sessionmaker(engine, expire_on_commit=False)
+
+    @classmethod
+    def from_url(cls, url: str) -> SqlMetadataStore:
+        return cls(create_sql_engine(url))
+
+    @contextmanager
+    def _session(self) -> Iterator[Session]:
+        with self._sessions.begin() as session:
+            yield session
+
+    # schema and health
+    def verify_schema(self) -> None:
+        from service.schema import verify_schema
+
+        verify_schema(self.engine)
+
+    def ping(self) -> None:
+        with self.engine.connect() as conn:
+            conn.execute(select(1))
+
+    # checkpoints
+    def add_checkpoint(self, new: NewCheckpoint) -> tuple[CheckpointRecord, bool]:
+        existing = self.find_checkpoint(new.sha256)
+        if existing is not None:
+            return existing, False
+        row = CheckpointRow(id=new_id("ck_"), created_at=utcnow(), **new.model_dump())
+        try:
+            with self._session() as session:
+                session.add(row)
+        except IntegrityError:
+            # A concurrent upload of the same bytes won the unique sha256.
+            existing = self.find_checkpoint(new.sha256)
+            if existing is None:
+                raise
+            return existing, False
+        return _checkpoint_record(row), True
+
+    def get_checkpoint(self, checkpoint_id: str) -> CheckpointRecord:
+        with self._session() as session:
+            row = session.get(CheckpointRow, checkpoint_id)
+            if row is None:
+                raise NotFoundError(
+                    f"no checkpoint with id '{checkpoint_id}'", code="checkpoint_not_found"
+                )
+            return _checkpoint_record(row)
+
+    def find_checkpoint(self, sha256: str) -> CheckpointRecord | None:
+        with self._session() as session:
+            row = session.scalars(select(CheckpointRow).filter_by(sha256=sha256)).one_or_none()
+            return None if row is None else _checkpoint_record(row)
+
+    def list_checkpoints(self, query: CheckpointQuery) -> Page[CheckpointRecord]:
+        descending = query.sort.startswith("-")
+        key = query.sort.removeprefix("-")
+        if key not in CHECKPOINT_SORT_KEYS:
+            known = ", ".join(CHECKPOINT_SORT_KEYS)
+            raise InvalidInputError(
+                f"cannot sort by '{query.sort}' (known: {known}, '-' for descending)",
+                code="validation_error",
+            )
+        column: ColumnElement[Any] = (
+            func.coalesce(CheckpointRow.epoch, NO_EPOCH)
+            if key == "epoch"
+            else getattr(CheckpointRow, key)
+        )
+        stmt = select(CheckpointRow)
+        for field in ("architecture", "domain", "selection", "theta0_sha256"):
+            value = getattr(query, field)
+            if value is not None:
+                stmt = stmt.where(getattr(CheckpointRow, field) == value)
+        if query.cursor is not None:
+            value, row_id = _decode_cursor(query.cursor, query.sort)
+            if key == "created_at":
+                value = _parse_time(value)
+            position = tuple_(column, CheckpointRow.id)
+            stmt = stmt.where(
+                position < (value, row_id) if descending else position > (value, row_id)
+            )
+        order = (
+            (column.desc(), CheckpointRow.id.desc()) if descending else (column, CheckpointRow.id)
+        )
+        stmt = stmt.order_by(*order).limit(query.limit + 1)
+        with self._session() as session:
+            rows = list(session.scalars(stmt))
+        items = [_checkpoint_record(row) for row in rows[: query.limit]]
+        next_cursor = None
+        if len(rows) > query.limit:
+            last = items[-1]
+            value = getattr(last, key)
+            if key == "epoch" and value is None:
+                value = NO_EPOCH
+            if key == "created_at":
+                value = value.isoformat()
+            next_cursor = _encode_cursor(query.sort, value, last.id)
+        return Page(items=items, next_cursor=next_cursor)
+
+    def delete_checkpoint(self, checkpoint_id: str) -> CheckpointRecord:
+        with self._session() as session:
+            row = session.get(CheckpointRow, checkpoint_id)
+            if row is None:
+                raise NotFoundError(
+                    f"no checkpoint with id '{checkpoint_id}'", code="checkpoint_not_found"
+                )
+            if row.selection == "init":
+                dependants = session.scalar(
+                    select(func.count())
+                    .select_from(CheckpointRow)
+                    .where(
+                        CheckpointRow.theta0_sha256 == row.theta0_sha256,
+                        CheckpointRow.id != row.id,
+                    )
+                )
+                if dependants:
+                    raise ConflictError(
+                        f"checkpoint '{checkpoint_id}' is the theta_0 of {dependants} other "
+                        "checkpoint(s); delete those first",
+                        code="checkpoint_in_use",
+                    )
+            model_id = session.scalar(
+                select(ModelRow.id).where(ModelRow.checkpoint_id == row.id).limit(1)
+            )
+            if model_id is not None:
+                raise ConflictError(
+                    f"checkpoint '{checkpoint_id}' holds the weights of model '{model_id}'",
+                    code="checkpoint_in_use",
+                )
+            record = _checkpoint_record(row)
+            session.delete(row)
+        return record
+
+    # datasets
+    def add_dataset(self, new: NewDataset) -> DatasetRecord:
+        row = DatasetRow(id=new_id("ds_"), created_at=utcnow(), **new.model_dump())
+        with self._session() as session:
+            session.add(row)
+        return DatasetRecord.model_validate(row, from_attributes=True)
+
+    def get_dataset(self, dataset_id: str) -> DatasetRecord:
+        with self._session() as session:
+            row = session.get(DatasetRow, dataset_id)
+            if row is None:
+                raise NotFoundError(f"no dataset with id '{dataset_id}'", code="dataset_not_found")
+            return DatasetRecord.model_validate(row, from_attributes=True)
+
+    # merge jobs and merged models
+    def add_job(self, request: dict[str, Any]) -> MergeJobRecord:
+        row = MergeJobRow(
+            id=new_id("job_"),
+            status=JobStatus.QUEUED.value,
+            request=request,
+            progress=0.0,
+            log="",
+            attempts=0,
+            created_at=utcnow(),
+        )
+        with self._session() as session:
+            session.add(row)
+        return _job_record(row)
+
+    def get_job(self, job_id: str) -> MergeJobRecord:
+        with self._session() as session:
+            row = session.get(MergeJobRow, job_id)
+            if row is None:
+                raise NotFoundError(f"no merge job with id '{job_id}'", code="job_not_found")
+            return _job_record(row)
+
+    def update_job(self, job_id: str, **changes: Any) -> MergeJobRecord:
+        unknown = set(changes) - (set(MergeJobRecord.model_fields) - {"id"})
+        if unknown:
+            raise ValueError(f"not merge job fields: {sorted(unknown)}")
+        with self._session() as session:
+            row = session.get(MergeJobRow, job_id, with_for_update=True)
+            if row is None:
+                raise NotFoundError(f"no merge job with id '{job_id}'", code="job_not_found")
+            for name, value in changes.items():
+                setattr(row, name, value.value if isinstance(value, JobStatus) else value)
+            session.flush()
+            return _job_record(row)
+
+    def list_jobs(
+        self, statuses: list[JobStatus] | None = None, limit: int = 50, cursor: str | None = None
+    ) -> Page[MergeJobRecord]:
+        stmt = select(MergeJobRow)
+        if statuses:
+            stmt = stmt.where(MergeJobRow.status.in_([s.value for s in statuses]))
+        if cursor is not None:
+            value, row_id = _decode_cursor(cursor, "created_at")
+            position = tuple_(MergeJobRow.created_at, MergeJobRow.id)
+            stmt = stmt.where(position > (_parse_time(value), row_id))
+        stmt = stmt.order_by(MergeJobRow.created_at, MergeJobRow.id).limit(limit + 1)
+        with self._session() as session:
+            rows = list(session.scalars(stmt))
+        items = [_job_record(row) for row in rows[:limit]]
+        next_cursor = None
+        if len(rows) > limit:
+            last = items[-1]
+            next_cursor = _encode_cursor("created_at", last.created_at.isoformat(), last.id)
+        return Page(items=items, next_cursor=next_cursor)
+
+    def add_model(self, new: NewModel) -> ModelRecord:
+        row = ModelRow(id=new_id("mdl_"), created_at=utcnow(), **new.model_dump())
+        with self._session() as session:
+            session.add(row)
+        return ModelRecord.model_validate(row, from_attributes=True)
+
+    def get_model(self, model_id: str) -> ModelRecord:
+        with self._session() as session:
+            row = session.get(ModelRow, model_id)
+            if row is None:
+                raise NotFoundError(f"no model with id '{model_id}'", code="model_not_found")
+            return ModelRecord.model_validate(row, from_attributes=True)
+
+    # tokens
+    def add_token(self, name: str, role: Role, secret_sha256: str) -> TokenRecord:
+        row = TokenRow(
+            id=new_id("tok_"),
+            name=name,
+            role=role.value,
+            secret_sha256=secret_sha256,
+            created_at=utcnow(),
+            revoked=False,
+        )
+        with self._session() as session:
+            session.add(row)
+        return TokenRecord.model_validate(row, from_attributes=True)
+
+    def find_token(self, secret_sha256: str) -> TokenRecord | None:
+        with self._session() as session:
+            row = session.scalars(
+                select(TokenRow).filter_by(secret_sha256=secret_sha256)
+            ).one_or_none()
+            return None if row is None else TokenRecord.model_validate(row, from_attributes=True)
+
+    def revoke_token(self, token_id: str) -> TokenRecord:
+        with self._session() as session:
+            row = session.get(TokenRow, token_id)
+            if row is None:
+                raise NotFoundError(f"no token with id '{token_id}'", code="not_found")
+            row.revoked = True
+            session.flush()
+            return TokenRecord.model_validate(row, from_attributes=True)
+
+    # blob bookkeeping
+    def referenced_blob_keys(self) -> set[str]:
+        with self._session() as session:
+            keys = set(session.scalars(select(CheckpointRow.blob_key)))
+            keys.update(session.scalars(select(DatasetRow.sha256)))
+        return keys
+
+
+def _parse_time(value: Any) -> datetime:
+    if not isinstance(value, str):
+        raise InvalidInputError(FOREIGN_CURSOR, code="invalid_cursor")
+    try:
+        return datetime.fromisoformat(value)
+    except ValueError as exc:
+        raise InvalidInputError(
+            "cursor is not one this service issued", code="invalid_cursor"
+        ) from exc

@@ -49,7 +49,7 @@ from tqdm import tqdm
 
 from immp_core import OBS_STEPS, PRED_STEPS, STEP_SECONDS
 from immp_core.data.tracks import Tracks
-from immp_core.errors import DataFormatError, ImmpError
+from immp_core.errors import DataFormatError, ImmpError, InvalidParameterError
 
 CIRCLE_RADIUS = 4.0
 NUM_HUMANS = 5
@@ -214,7 +214,7 @@ def write_crowdnav(
 ) -> list[Episode]:
     """Simulate episodes 0..num_episodes-1 and write them as deterministic gzip'd CSV."""
     if num_episodes < 1:
-        raise ImmpError("need at least one episode", code="invalid_argument")
+        raise InvalidParameterError(f"need at least one episode, got {num_episodes}")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     episodes = []

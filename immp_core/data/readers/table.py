@@ -1,0 +1,83 @@
+"""The generic upload table: CSV with a header row `frame,agent_id,x,y[,role]`.
+
+Columns may come in any order. Any other column is rejected rather than ignored, so a
+misspelt `role` cannot silently turn every agent into a human. Header names are exact
+(lower case). `role` is `robot` or `human`; without the column every agent is human.
+Frames are integers (integral floats such as `12.0` are accepted); t = frame / fps.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from immp_core.data.readers.parsing import Rows, csv_fields, load_text
+from immp_core.data.tracks import Tracks
+from immp_core.errors import DataFormatError
+
+REQUIRED_COLUMNS = ("frame", "agent_id", "x", "y")
+ROLE_COLUMN = "role"
+ROLES = ("robot", "human")
+
+
+def read_table(source: str | Path | bytes, fps: float, name: str) -> Tracks:
+    """An uploaded table as tracks; `source` is a path or the file's bytes, `name` its name."""
+    fps = _check_fps(fps, name)
+    numbered = csv_fields(load_text(source, name), name)
+    if not numbered:
+        raise DataFormatError("empty file", file=name)
+    header_line, header = numbered[0]
+    columns = _check_header(header, header_line, name)
+    rows = Rows.build(numbered[1:], columns, name)
+    values = rows.convert({"frame": "int", "agent_id": "int", "x": "float", "y": "float"})
+    rows.check_unique("frame", values["frame"], "agent_id", values["agent_id"])
+    robot_ids: frozenset[int] = frozenset()
+    if ROLE_COLUMN in columns:
+        roles = rows.text(ROLE_COLUMN)
+        unknown = ~np.isin(roles, ROLES)
+        if unknown.any():
+            row = int(np.argmax(unknown))
+            raise rows.error(
+                row, ROLE_COLUMN, f"unknown role {str(roles[row])!r} (expected 'robot' or 'human')"
+            )
+        robot_ids = rows.robot_ids(values["agent_id"], roles == "robot", ROLE_COLUMN)
+    rows.check_enough()
+    return Tracks(
+        values["agent_id"], values["frame"] / fps, values["x"], values["y"], robot_ids, name
+    )
+
+
+def _check_fps(fps: float, name: str) -> float:
+    is_number = isinstance(fps, int | float) and not isinstance(fps, bool)
+    if not (is_number and math.isfinite(fps) and fps > 0):
+        raise DataFormatError(
+            f"frame rate must be a positive finite number, got {fps!r}", file=name, field="fps"
+        )
+    return float(fps)
+
+
+def _check_header(header: list[str], line: int, name: str) -> tuple[str, ...]:
+    allowed = (*REQUIRED_COLUMNS, ROLE_COLUMN)
+    if not set(header) & set(allowed):
+        hint = ""
+        if len(header) == 1 and (";" in header[0] or "\t" in header[0]):
+            hint = "; columns must be separated by commas"
+        raise DataFormatError(
+            f"no header row: the first line must name the columns "
+            f"{','.join(REQUIRED_COLUMNS)}[,{ROLE_COLUMN}], got {','.join(header)!r}{hint}",
+            file=name, line=line,
+        )
+    for position, column in enumerate(header):
+        if column in header[:position]:
+            raise DataFormatError("column appears twice", file=name, line=line, field=column)
+        if column not in allowed:
+            raise DataFormatError(
+                f"unknown column (allowed: {', '.join(allowed)})",
+                file=name, line=line, field=column,
+            )
+    for column in REQUIRED_COLUMNS:
+        if column not in header:
+            raise DataFormatError("missing column", file=name, line=line, field=column)
+    return tuple(header)

@@ -1,0 +1,202 @@
+"""A checkpoint pool on disk: one shared theta_0, the per-domain members, a manifest.
+
+Layout of a pool directory:
+- `theta0.safetensors`: the initial weights every member was trained from,
+- `<domain>-<selection>[-e<epoch>].safetensors`: one file per member (interval
+  checkpoints carry their epoch, best-of selections do not),
+- `manifest.json`: one entry per file (path, architecture, domain, selection, epoch,
+  metrics, sha256 of the file, theta0_sha256).
+
+A pool may hold several domains, all sharing the one theta_0; anything trained from a
+different theta_0 is refused, because its task vector would be meaningless.
+Writers are not safe against two processes updating the same pool at once.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from immp_core.checkpoints import (
+    Checkpoint,
+    checkpoint_to_bytes,
+    load_checkpoint,
+    save_checkpoint,
+    state_sha256,
+)
+from immp_core.errors import CheckpointError, IncompatibleCheckpointsError
+
+THETA0_FILE = "theta0.safetensors"
+MANIFEST_FILE = "manifest.json"
+MANIFEST_VERSION = 1
+
+
+@dataclass
+class Pool:
+    """theta_0 and the member checkpoints, all trained from it."""
+
+    theta0: Checkpoint
+    members: list[Checkpoint]
+
+    @property
+    def theta0_sha256(self) -> str:
+        return self.theta0.meta.theta0_sha256
+
+
+def member_filename(ckpt: Checkpoint) -> str:
+    meta = ckpt.meta
+    suffix = f"-e{meta.epoch}" if meta.selection == "epoch" else ""
+    return f"{meta.domain}-{meta.selection}{suffix}.safetensors"
+
+
+def read_manifest(pool_dir: str | Path) -> dict[str, Any]:
+    """The pool's manifest, or an empty one for a directory that holds no pool yet."""
+    path = Path(pool_dir) / MANIFEST_FILE
+    if not path.exists():
+        return {
+            "version": MANIFEST_VERSION,
+            "architecture": None,
+            "theta0_sha256": None,
+            "entries": [],
+        }
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise CheckpointError(f"{path}: manifest is not valid JSON: {exc}") from exc
+    if not isinstance(manifest, dict) or manifest.get("version") != MANIFEST_VERSION:
+        raise CheckpointError(f"{path}: not a version {MANIFEST_VERSION} pool manifest")
+    return manifest
+
+
+def write_theta0(pool_dir: str | Path, theta0: Checkpoint) -> Path:
+    """Put theta_0 in the pool; if the pool already has one, it must be byte-identical."""
+    pool_dir = Path(pool_dir)
+    path = pool_dir / THETA0_FILE
+    if theta0.meta.selection != "init" or state_sha256(theta0.state) != theta0.meta.theta0_sha256:
+        raise CheckpointError(
+            "theta_0 must be an 'init' checkpoint whose theta0_sha256 is the hash of its own state"
+        )
+    data = checkpoint_to_bytes(theta0)
+    if path.exists():
+        if path.read_bytes() != data:
+            existing = load_checkpoint(path)
+            raise IncompatibleCheckpointsError(
+                f"{path} holds theta_0 {existing.meta.theta0_sha256[:12]} "
+                f"({existing.architecture}), not {theta0.meta.theta0_sha256[:12]} "
+                f"({theta0.architecture}): use the same architecture, config and seed, "
+                "or another pool directory"
+            )
+    else:
+        save_checkpoint(path, theta0)
+    _record(pool_dir, theta0, [(path, hashlib.sha256(data).hexdigest())])
+    return path
+
+
+def add_members(pool_dir: str | Path, members: Iterable[Checkpoint]) -> list[Path]:
+    """Write members into a pool that has its theta_0; replaces files of the same name."""
+    pool_dir = Path(pool_dir)
+    theta0 = _load_theta0(pool_dir)
+    members = list(members)
+    for ckpt in members:
+        _check_compatible(theta0, ckpt)
+    written = []
+    for ckpt in members:
+        path = pool_dir / member_filename(ckpt)
+        written.append((path, save_checkpoint(path, ckpt)))
+    _record(pool_dir, theta0, written, members)
+    return [path for path, _ in written]
+
+
+def write_pool(
+    pool_dir: str | Path, theta0: Checkpoint, members: Iterable[Checkpoint]
+) -> list[Path]:
+    """theta_0 and members into `pool_dir`; returns every file written, theta_0 first."""
+    return [write_theta0(pool_dir, theta0), *add_members(pool_dir, members)]
+
+
+def load_pool(
+    pool_dir: str | Path,
+    domains: Sequence[str] | None = None,
+    selections: Sequence[str] | None = None,
+) -> Pool:
+    """The pool's theta_0 and the members matching `domains` / `selections` (None: all).
+
+    Each file is checked against its manifest sha256 and against the pool's theta_0.
+    """
+    pool_dir = Path(pool_dir)
+    manifest = read_manifest(pool_dir)
+    theta0 = _load_theta0(pool_dir)
+    members = []
+    for entry in manifest["entries"]:
+        if entry["selection"] == "init":
+            continue
+        if domains is not None and entry["domain"] not in domains:
+            continue
+        if selections is not None and entry["selection"] not in selections:
+            continue
+        path = pool_dir / entry["path"]
+        data = path.read_bytes() if path.is_file() else b""
+        if hashlib.sha256(data).hexdigest() != entry["sha256"]:
+            raise CheckpointError(f"{path}: missing or changed since the manifest was written")
+        ckpt = load_checkpoint(data)
+        _check_compatible(theta0, ckpt)
+        members.append(ckpt)
+    return Pool(theta0, members)
+
+
+def _load_theta0(pool_dir: Path) -> Checkpoint:
+    path = pool_dir / THETA0_FILE
+    if not path.is_file():
+        raise CheckpointError(f"{pool_dir}: not a pool (no {THETA0_FILE})")
+    return load_checkpoint(path)
+
+
+def _check_compatible(theta0: Checkpoint, ckpt: Checkpoint) -> None:
+    if (
+        ckpt.architecture != theta0.architecture
+        or ckpt.meta.theta0_sha256 != theta0.meta.theta0_sha256
+    ):
+        raise IncompatibleCheckpointsError(
+            f"checkpoint {ckpt.meta.domain}/{ckpt.meta.selection} ({ckpt.architecture}, theta_0 "
+            f"{ckpt.meta.theta0_sha256[:12]}) was not trained from this pool's theta_0 "
+            f"({theta0.architecture}, {theta0.meta.theta0_sha256[:12]})"
+        )
+
+
+def _record(
+    pool_dir: Path,
+    theta0: Checkpoint,
+    files: list[tuple[Path, str]],
+    checkpoints: list[Checkpoint] | None = None,
+) -> None:
+    """Add or replace manifest entries for `files` (theta_0 itself when no checkpoints given)."""
+    manifest = read_manifest(pool_dir)
+    manifest["architecture"] = theta0.architecture
+    manifest["theta0_sha256"] = theta0.meta.theta0_sha256
+    entries = {entry["path"]: entry for entry in manifest["entries"]}
+    for (path, sha256), ckpt in zip(files, checkpoints or [theta0], strict=True):
+        entries[path.name] = {
+            "path": path.name,
+            "architecture": ckpt.architecture,
+            "domain": ckpt.meta.domain,
+            "selection": ckpt.meta.selection,
+            "epoch": ckpt.meta.epoch,
+            "metrics": ckpt.meta.metrics,
+            "sha256": sha256,
+            "theta0_sha256": ckpt.meta.theta0_sha256,
+        }
+    # theta_0 first, then by file name, so the manifest does not depend on write order.
+    manifest["entries"] = sorted(
+        entries.values(), key=lambda e: (e["path"] != THETA0_FILE, e["path"])
+    )
+    text = json.dumps(manifest, indent=2, sort_keys=True) + "\n"
+    fd, tmp = tempfile.mkstemp(dir=pool_dir, prefix=f".{MANIFEST_FILE}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as handle:
+        handle.write(text)
+    os.replace(tmp, pool_dir / MANIFEST_FILE)

@@ -1,0 +1,79 @@
+"""`immp pretrain`: train source domains from the shared theta_0 into a checkpoint pool."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from immp_core.errors import InvalidParameterError
+from immp_core.models.registry import architecture_class
+from immp_core.pretrain import pretrain_domain, pretrain_sources
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "pretrain",
+        help="pre-merging: train per-domain checkpoints from one theta_0 into a pool",
+        description="Writes theta_0, best_ade/fde/cr/mr and every INTERVAL-th epoch of each "
+        "domain into the pool directory OUT, with a manifest.json.",
+    )
+    parser.add_argument("--arch", required=True, help="backbone architecture, e.g. gametheoretic")
+    which = parser.add_mutually_exclusive_group(required=True)
+    which.add_argument("--domain", help="one source domain, e.g. ethucy-wo-zara2")
+    which.add_argument(
+        "--all-sources-for", metavar="TARGET", help="every source domain of TARGET (e.g. thor)"
+    )
+    parser.add_argument("--out", required=True, type=Path, help="pool directory")
+    parser.add_argument("--epochs", type=int, default=15, help="epochs of every stage")
+    parser.add_argument(
+        "--stage-epochs",
+        action="append",
+        default=[],
+        metavar="STAGE=N",
+        help="epochs of one stage, overriding --epochs (repeatable)",
+    )
+    parser.add_argument("--interval", type=int, default=5, help="keep every C-th epoch")
+    parser.add_argument("--seed", type=int, default=0, help="seed of theta_0 and of training")
+    parser.add_argument("--batch-size", type=int, default=128)
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument(
+        "--max-train-samples",
+        type=int,
+        default=None,
+        help="train on a seeded random subset of this size (quick runs)",
+    )
+    parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if any)")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    parser.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    architecture_class(args.arch)  # an unknown name fails here, before any data is built
+    options = {
+        "epochs": args.epochs,
+        "interval": args.interval,
+        "seed": args.seed,
+        "batch_size": args.batch_size,
+        "lr": args.lr,
+        "max_train_samples": args.max_train_samples,
+        "device": args.device,
+        "progress": not args.no_progress,
+        "stage_epochs": _stage_epochs(args.stage_epochs),
+    }
+    if args.domain is not None:
+        written = {args.domain: pretrain_domain(args.arch, args.domain, args.out, **options)}
+    else:
+        written = pretrain_sources(args.arch, args.all_sources_for, args.out, **options)
+    for domain, paths in written.items():
+        print(f"{domain}: {len(paths)} files in {args.out}")
+    return 0
+
+
+def _stage_epochs(values: list[str]) -> dict[str, int]:
+    parsed = {}
+    for value in values:
+        stage, sep, count = value.partition("=")
+        if not sep or not count.strip().isdigit():
+            raise InvalidParameterError(f"--stage-epochs: expected STAGE=N, got '{value}'")
+        parsed[stage.strip()] = int(count)
+    return parsed

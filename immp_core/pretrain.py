@@ -1,0 +1,274 @@
+"""Pre-merging (the paper's Alg. 1): train one source domain from the shared theta_0 into a pool.
+
+theta_0 is the planner built on the CPU right after `torch.manual_seed(seed)`, so the
+same architecture, config and seed give a byte-identical theta_0 file for every domain
+and machine. Training runs the architecture's stages in order (GameTheoretic: the
+forecaster, then the planner with the forecaster frozen). Every stage trains `epochs`
+epochs unless `stage_epochs` names its own count (e.g. {"forecaster": 30}). Each stage
+has its own Adam and a ReduceLROnPlateau stepped once per EPOCH on that stage's
+validation loss. After every epoch of the last stage the validation metrics decide
+which checkpoints the pool keeps: the best ADE, FDE, CR and MR (a strictly lower value
+replaces the kept one, so ties keep the earlier epoch) and every `interval`-th epoch.
+
+On the CPU a seed makes the whole run deterministic; CUDA kernels (cuDNN LSTMs) are not
+bitwise deterministic, so GPU runs give the same theta_0 but slightly different members.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from immp_core.checkpoints import SHARED_DOMAIN, Checkpoint, CheckpointMeta, state_sha256
+from immp_core.data.batch import iterate_batches
+from immp_core.data.domains import domain_names, load_split, sources_for
+from immp_core.data.samples import SampleSet
+from immp_core.device import resolve_device
+from immp_core.errors import InvalidParameterError, UnknownNameError
+from immp_core.evaluate import evaluate
+from immp_core.models.base import Planner
+from immp_core.models.registry import build
+from immp_core.pool import add_members, write_theta0
+
+# The selection rules of the pool, each keeping the epoch with the lowest value of a metric.
+BEST_SELECTIONS = {"best_ade": "ade", "best_fde": "fde", "best_cr": "cr", "best_mr": "mr"}
+
+
+def initial_checkpoint(
+    architecture: str, config: dict[str, Any] | None = None, seed: int = 0
+) -> Checkpoint:
+    """theta_0: the planner as initialised under `seed`, the same file for every domain."""
+    # Forked so that making theta_0 leaves the caller's RNG where it was.
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        model = build(architecture, config)
+    state = {k: v.detach().clone().contiguous() for k, v in model.state_dict().items()}
+    meta = CheckpointMeta(
+        component=model.stages[-1],
+        domain=SHARED_DOMAIN,
+        selection="init",
+        epoch=0,
+        metrics={},
+        theta0_sha256=state_sha256(state),
+    )
+    return Checkpoint(architecture, model.config_dict(), meta, state)
+
+
+def pretrain_domain(
+    architecture: str,
+    domain: str,
+    out_dir: str | Path,
+    *,
+    epochs: int,
+    interval: int,
+    seed: int,
+    config: dict[str, Any] | None = None,
+    batch_size: int = 128,
+    max_train_samples: int | None = None,
+    device: str | torch.device | None = None,
+    progress: bool = True,
+    stage_epochs: Mapping[str, int] | None = None,
+    lr: float = 1e-3,
+) -> list[Path]:
+    """Train `architecture` on `domain`'s train split into the pool at `out_dir`.
+
+    `max_train_samples` trains on a seeded random subset (quick runs). Returns the files
+    written, theta_0 first.
+    """
+    if domain not in domain_names():
+        raise UnknownNameError(f"unknown domain '{domain}' (known: {', '.join(domain_names())})")
+    train = load_split(domain, "train")
+    if max_train_samples is not None:
+        if max_train_samples < 1:
+            raise InvalidParameterError(
+                f"max_train_samples must be at least 1, not {max_train_samples}"
+            )
+        if max_train_samples < len(train):
+            picker = np.random.default_rng([seed, 1])
+            train = train.subset(
+                np.sort(picker.choice(len(train), max_train_samples, replace=False))
+            )
+    return pretrain_on_samples(
+        architecture,
+        domain,
+        train,
+        load_split(domain, "val"),
+        out_dir,
+        epochs=epochs,
+        interval=interval,
+        seed=seed,
+        config=config,
+        batch_size=batch_size,
+        device=device,
+        progress=progress,
+        stage_epochs=stage_epochs,
+        lr=lr,
+    )
+
+
+def pretrain_sources(
+    architecture: str, target: str, out_dir: str | Path, **kwargs: Any
+) -> dict[str, list[Path]]:
+    """`pretrain_domain` for every source of `target`, all into one pool; files per domain."""
+    return {
+        domain: pretrain_domain(architecture, domain, out_dir, **kwargs)
+        for domain in sources_for(target)
+    }
+
+
+def pretrain_on_samples(
+    architecture: str,
+    domain: str,
+    train: SampleSet,
+    val: SampleSet,
+    out_dir: str | Path,
+    *,
+    epochs: int,
+    interval: int,
+    seed: int,
+    config: dict[str, Any] | None = None,
+    batch_size: int = 128,
+    device: str | torch.device | None = None,
+    progress: bool = True,
+    stage_epochs: Mapping[str, int] | None = None,
+    lr: float = 1e-3,
+) -> list[Path]:
+    """Pre-merging on given train / val samples, labelled `domain` in the pool."""
+    for name, value in (("epochs", epochs), ("interval", interval), ("batch_size", batch_size)):
+        if value < 1:
+            raise InvalidParameterError(f"{name} must be at least 1, not {value}")
+    if len(train) == 0 or len(val) == 0:
+        raise InvalidParameterError(
+            f"domain '{domain}' has {len(train)} train and {len(val)} "
+            "val samples; pre-merging needs both"
+        )
+    if not domain or domain == SHARED_DOMAIN:
+        raise InvalidParameterError(f"'{domain}' cannot name a source domain")
+    theta0 = initial_checkpoint(architecture, config, seed)
+    model = theta0.build_model()
+    counts = _stage_epochs(model, epochs, stage_epochs)
+    # Refuse a pool of another theta_0 before spending any time on training.
+    theta0_path = write_theta0(out_dir, theta0)
+    target = resolve_device(device)
+    model.to(target)
+    torch.manual_seed(seed)
+    shuffler = np.random.default_rng([seed, 2])
+    members: list[Checkpoint] = []
+    best: dict[str, tuple[float, Checkpoint]] = {}
+    for stage in model.stages:
+        final = stage == model.stages[-1]
+        optimizer, scheduler = _optimiser(model, stage, lr)
+        bar = tqdm(
+            range(1, counts[stage] + 1), desc=f"{domain} {stage}", disable=not progress, leave=True
+        )
+        for epoch in bar:
+            train_loss = _train_epoch(model, stage, train, batch_size, shuffler, optimizer, target)
+            val_loss = _mean_loss(model, stage, val, batch_size, target)
+            scheduler.step(val_loss)
+            if not final:
+                bar.set_postfix(loss=f"{train_loss:.4f}", val_loss=f"{val_loss:.4f}")
+                continue
+            metrics = {
+                **evaluate(model, val, batch_size=batch_size, device=target),
+                "loss": val_loss,
+            }
+            bar.set_postfix(loss=f"{train_loss:.4f}", val_ade=f"{metrics['ade']:.3f}")
+            for selection, key in BEST_SELECTIONS.items():
+                if selection not in best or metrics[key] < best[selection][0]:
+                    best[selection] = (
+                        metrics[key],
+                        _snapshot(model, theta0, domain, selection, epoch, metrics),
+                    )
+            if epoch % interval == 0:
+                members.append(_snapshot(model, theta0, domain, "epoch", epoch, metrics))
+    kept = [best[selection][1] for selection in BEST_SELECTIONS]
+    return [theta0_path, *add_members(out_dir, kept + members)]
+
+
+def _stage_epochs(
+    model: Planner, epochs: int, stage_epochs: Mapping[str, int] | None
+) -> dict[str, int]:
+    counts = {stage: epochs for stage in model.stages}
+    for stage, count in (stage_epochs or {}).items():
+        if stage not in counts:
+            raise UnknownNameError(
+                f"unknown stage '{stage}' for '{model.architecture}' "
+                f"(stages: {', '.join(model.stages)})"
+            )
+        if count < 1:
+            raise InvalidParameterError(
+                f"epochs of stage '{stage}' must be at least 1, not {count}"
+            )
+        counts[stage] = count
+    return counts
+
+
+def _optimiser(
+    model: Planner, stage: str, lr: float
+) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.ReduceLROnPlateau]:
+    """Adam over the stage's parameters; everything else is frozen for the stage."""
+    trainable = set(model.stage_parameters(stage))
+    params = []
+    for name, param in model.named_parameters():
+        param.requires_grad_(name in trainable)
+        if name in trainable:
+            params.append(param)
+    optimizer = torch.optim.Adam(params, lr=lr)
+    return optimizer, torch.optim.lr_scheduler.ReduceLROnPlateau(optimizer, factor=0.5, patience=2)
+
+
+def _train_epoch(
+    model: Planner,
+    stage: str,
+    train: SampleSet,
+    batch_size: int,
+    shuffler: np.random.Generator,
+    optimizer: torch.optim.Optimizer,
+    device: torch.device,
+) -> float:
+    model.train()
+    total = torch.zeros((), device=device)
+    for batch in iterate_batches(train, batch_size, shuffle=True, generator=shuffler):
+        batch = batch.to(device)
+        loss = model.loss(batch, stage)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        # Accumulated on the device: one host sync per epoch, not per batch.
+        total += loss.detach() * len(batch)
+    return float(total) / len(train)
+
+
+def _mean_loss(
+    model: Planner, stage: str, samples: SampleSet, batch_size: int, device: torch.device
+) -> float:
+    model.eval()
+    total = torch.zeros((), device=device)
+    with torch.no_grad():
+        for batch in iterate_batches(samples, batch_size):
+            total += model.loss(batch.to(device), stage) * len(batch)
+    return float(total) / len(samples)
+
+
+def _snapshot(
+    model: Planner,
+    theta0: Checkpoint,
+    domain: str,
+    selection: str,
+    epoch: int,
+    metrics: dict[str, float],
+) -> Checkpoint:
+    meta = CheckpointMeta(
+        component=model.stages[-1],
+        domain=domain,
+        selection=selection,
+        epoch=epoch,
+        metrics=dict(metrics),
+        theta0_sha256=theta0.meta.theta0_sha256,
+    )
+    return Checkpoint.from_model(model, meta)

@@ -1,0 +1,190 @@
+"""Pre-merging on real THÖR and zara1 slices with a tiny GameTheoretic backbone."""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+
+from immp_core.checkpoints import load_checkpoint
+from immp_core.cli import main
+from immp_core.data.domains import load_split
+from immp_core.errors import IncompatibleCheckpointsError, InvalidParameterError, UnknownNameError
+from immp_core.evaluate import evaluate
+from immp_core.pool import add_members, load_pool, read_manifest
+from immp_core.pretrain import pretrain_domain
+
+RUN: dict[str, Any] = {
+    "epochs": 4,
+    "interval": 2,
+    "seed": 3,
+    "config": {"hidden": 8},
+    "batch_size": 16,
+    "max_train_samples": 48,
+    "stage_epochs": {"forecaster": 2},
+    "progress": False,
+    "device": "cpu",
+}
+
+
+def run(domain: str, out: Path, **overrides: Any) -> list[Path]:
+    """The tiny pre-merging run of these tests, with `overrides`."""
+    return pretrain_domain("gametheoretic", domain, out, **{**RUN, **overrides})
+
+
+EXPECTED = ["best_ade", "best_fde", "best_cr", "best_mr", "epoch-e2", "epoch-e4"]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread() -> Iterator[None]:
+    # Tiny models run fastest on one thread; a second one only spins on a shared machine.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def pools(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """thor and zara1 each into their own pool, and thor once more (determinism)."""
+    root = tmp_path_factory.mktemp("pools")
+    for name, domain in (("thor", "thor"), ("zara1", "zara1"), ("thor_again", "thor")):
+        run(domain, root / name)
+    return {name: root / name for name in ("thor", "zara1", "thor_again")}
+
+
+def test_pool_holds_exactly_the_expected_selections(pools: dict[str, Path]) -> None:
+    manifest = read_manifest(pools["thor"])
+    paths = [entry["path"] for entry in manifest["entries"]]
+    assert paths == ["theta0.safetensors", *sorted(f"thor-{s}.safetensors" for s in EXPECTED)]
+    assert sorted(p.name for p in pools["thor"].glob("*.safetensors")) == sorted(paths)
+    theta0 = load_checkpoint(pools["thor"] / "theta0.safetensors")
+    for entry in manifest["entries"]:
+        ckpt = load_checkpoint(pools["thor"] / entry["path"])
+        assert ckpt.meta.theta0_sha256 == theta0.meta.theta0_sha256 == entry["theta0_sha256"]
+        assert (
+            entry["sha256"]
+            == hashlib.sha256((pools["thor"] / entry["path"]).read_bytes()).hexdigest()
+        )
+        assert ckpt.meta.selection == entry["selection"] and ckpt.meta.epoch == entry["epoch"]
+    epochs = sorted(e["epoch"] for e in manifest["entries"] if e["selection"] == "epoch")
+    assert epochs == [2, 4]
+
+
+def test_best_selections_hold_the_best_recorded_values(pools: dict[str, Path]) -> None:
+    pool = load_pool(pools["thor"])
+    by_selection = {m.meta.selection: m for m in pool.members if m.meta.selection != "epoch"}
+    intervals = [m for m in pool.members if m.meta.selection == "epoch"]
+    for selection, metric in (
+        ("best_ade", "ade"),
+        ("best_fde", "fde"),
+        ("best_cr", "cr"),
+        ("best_mr", "mr"),
+    ):
+        best = by_selection[selection]
+        assert best.meta.epoch in range(1, 5)
+        assert all(best.meta.metrics[metric] <= m.meta.metrics[metric] for m in intervals)
+        # A kept epoch that is also an interval epoch stores the same state.
+        for m in intervals:
+            if m.meta.epoch == best.meta.epoch:
+                assert all(torch.equal(m.state[k], best.state[k]) for k in m.state)
+
+
+def test_recorded_metrics_belong_to_the_stored_weights(pools: dict[str, Path]) -> None:
+    ckpt = load_checkpoint(pools["thor"] / "thor-best_ade.safetensors")
+    measured = evaluate(ckpt.build_model(), load_split("thor", "val"), batch_size=16)
+    for key in ("ade", "fde", "cr", "mr"):
+        assert measured[key] == pytest.approx(ckpt.meta.metrics[key], rel=1e-5, abs=1e-7)
+
+
+def test_forecaster_trains_first_then_stays_frozen(pools: dict[str, Path]) -> None:
+    pool = load_pool(pools["thor"])
+    forecaster = [k for k in pool.theta0.state if k.startswith("forecaster.")]
+    planner = [k for k in pool.theta0.state if k not in forecaster]
+    assert forecaster and planner
+    first, *rest = pool.members
+    assert not all(torch.equal(first.state[k], pool.theta0.state[k]) for k in forecaster)
+    for member in rest:
+        assert all(torch.equal(member.state[k], first.state[k]) for k in forecaster)
+    epochs = {m.meta.epoch: m for m in pool.members if m.meta.selection == "epoch"}
+    assert not all(torch.equal(epochs[2].state[k], epochs[4].state[k]) for k in planner)
+
+
+def test_theta0_is_byte_identical_across_domains_and_pools_merge(pools: dict[str, Path]) -> None:
+    theta0 = (pools["thor"] / "theta0.safetensors").read_bytes()
+    assert (pools["zara1"] / "theta0.safetensors").read_bytes() == theta0
+    add_members(pools["zara1"], load_pool(pools["thor"]).members)
+    both = load_pool(pools["zara1"])
+    assert sorted({m.meta.domain for m in both.members}) == ["thor", "zara1"]
+    assert len(load_pool(pools["zara1"], domains=["thor"], selections=["best_ade"]).members) == 1
+
+
+def test_same_seed_same_files_on_cpu(pools: dict[str, Path]) -> None:
+    for path in pools["thor"].glob("*.safetensors"):
+        assert (pools["thor_again"] / path.name).read_bytes() == path.read_bytes(), path.name
+
+
+def test_a_pool_of_another_theta0_is_refused_before_training(
+    pools: dict[str, Path], tmp_path: Path
+) -> None:
+    before = read_manifest(pools["thor"])
+    with pytest.raises(IncompatibleCheckpointsError, match="theta_0"):
+        run("zara1", pools["thor"], seed=4)
+    assert read_manifest(pools["thor"]) == before
+
+
+def test_bad_arguments_name_the_field(tmp_path: Path) -> None:
+    with pytest.raises(UnknownNameError, match="domain 'atlantis'"):
+        run("atlantis", tmp_path)
+    with pytest.raises(UnknownNameError, match="stage 'decoder'"):
+        run("thor", tmp_path, stage_epochs={"decoder": 1})
+    with pytest.raises(InvalidParameterError, match="interval"):
+        run("thor", tmp_path, interval=0)
+    assert not (tmp_path / "theta0.safetensors").exists()
+
+
+@pytest.mark.parametrize(
+    ("argv", "field"),
+    [
+        (["--arch", "nope", "--domain", "thor"], "architecture 'nope'"),
+        (["--arch", "dipp", "--domain", "atlantis"], "domain 'atlantis'"),
+        (["--arch", "dipp", "--domain", "thor", "--stage-epochs", "planner"], "--stage-epochs"),
+    ],
+)
+def test_cli_errors_are_one_line(
+    argv: list[str], field: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["pretrain", *argv, "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert field in err and "\n" not in err
+
+
+def test_cli_run_writes_a_pool(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    argv = [
+        "pretrain",
+        "--arch",
+        "dipp",
+        "--domain",
+        "thor",
+        "--out",
+        str(tmp_path),
+        "--epochs",
+        "1",
+        "--interval",
+        "1",
+        "--max-train-samples",
+        "16",
+        "--batch-size",
+        "16",
+        "--device",
+        "cpu",
+        "--no-progress",
+    ]
+    assert main(argv) == 0
+    assert "thor: 6 files" in capsys.readouterr().out
+    selections = sorted(e["selection"] for e in read_manifest(tmp_path)["entries"])
+    assert selections == ["best_ade", "best_cr", "best_fde", "best_mr", "epoch", "init"]

@@ -45,6 +45,7 @@ ERROR_STATUS: dict[str, int] = {
     # request shape
     "malformed_body": 400,
     "invalid_cursor": 400,
+    "invalid_sort": 422,
     "validation_error": 422,
     "invalid_metadata": 422,
     "invalid_name": 422,
@@ -79,6 +80,9 @@ ERROR_STATUS: dict[str, int] = {
     "forbidden": 403,
     # server side
     "schema_out_of_date": 503,
+    "not_ready": 503,
+    "invalid_settings": 500,
+    "invalid_blob_key": 500,
     "insecure_settings": 500,
     "internal_error": 500,
 }

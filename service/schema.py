@@ -51,7 +51,7 @@ def _run(engine: Engine, step: object, revision: str) -> None:
         step(config, revision)  # type: ignore[operator]
 
 
-def verify_schema(engine: Engine) -> None:
+def verify_schema(engine: Engine, upgrade_command: str = UPGRADE_COMMAND) -> None:
     """Raise SchemaOutOfDateError, naming the command that fixes it, unless at head."""
     current = current_revision(engine)
     head = head_revision()
@@ -59,6 +59,5 @@ def verify_schema(engine: Engine) -> None:
         found = "an empty database" if current is None else f"schema revision {current}"
         raise SchemaOutOfDateError(
             f"{engine.url.render_as_string(hide_password=True)} has {found}, the service needs "
-            f"revision {head}; run `{UPGRADE_COMMAND} --data-dir DIR` (or with IMMP_DATABASE_URL "
-            "set) first"
+            f"revision {head}; run `{upgrade_command}` first"
         )

@@ -8,6 +8,7 @@ from urllib.parse import urlsplit
 
 from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+from sqlalchemy.engine import make_url
 
 from service.errors import InsecureSettingsError
 
@@ -45,7 +46,7 @@ class Settings(BaseSettings):
         data_dir = self.data_dir.expanduser().absolute()
         self.data_dir = data_dir
         if self.database_url is None:
-            self.database_url = f"sqlite:///{data_dir / 'immp.db'}"
+            self.database_url = self._default_db_url()
         if self.blob_url is None:
             self.blob_url = f"file://{data_dir / 'blobs'}"
         return self
@@ -59,6 +60,17 @@ class Settings(BaseSettings):
     def blobs_url(self) -> str:
         assert self.blob_url is not None  # filled by the validator
         return self.blob_url
+
+    @property
+    def upgrade_command(self) -> str:
+        """The exact command that brings this configuration's database to the latest schema."""
+        if self.db_url == self._default_db_url():
+            return f"immp db upgrade --data-dir {self.data_dir}"
+        shown = make_url(self.db_url).render_as_string(hide_password=True)
+        return f"IMMP_DATABASE_URL='{shown}' immp db upgrade"
+
+    def _default_db_url(self) -> str:
+        return f"sqlite:///{self.data_dir / 'immp.db'}"
 
     def check_production(self) -> None:
         """In production mode, refuse the placeholder secrets of examples and compose files."""

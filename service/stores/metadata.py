@@ -45,8 +45,8 @@ class MetadataStore(ABC):
 
     # schema and health
     @abstractmethod
-    def verify_schema(self) -> None:
-        """Raise SchemaOutOfDateError (naming the upgrade command) unless the schema is at head."""
+    def verify_schema(self, upgrade_command: str) -> None:
+        """Raise SchemaOutOfDateError naming `upgrade_command` unless the schema is at head."""
 
     @abstractmethod
     def ping(self) -> None:

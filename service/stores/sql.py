@@ -118,10 +118,10 @@ class SqlMetadataStore(MetadataStore):
             yield session
 
     # schema and health
-    def verify_schema(self) -> None:
+    def verify_schema(self, upgrade_command: str) -> None:
         from service.schema import verify_schema
 
-        verify_schema(self.engine)
+        verify_schema(self.engine, upgrade_command)
 
     def ping(self) -> None:
         with self.engine.connect() as conn:
@@ -165,7 +165,7 @@ class SqlMetadataStore(MetadataStore):
             known = ", ".join(CHECKPOINT_SORT_KEYS)
             raise InvalidInputError(
                 f"cannot sort by '{query.sort}' (known: {known}, '-' for descending)",
-                code="validation_error",
+                code="invalid_sort",
             )
         column: ColumnElement[Any] = (
             func.coalesce(CheckpointRow.epoch, NO_EPOCH)

@@ -1,0 +1,48 @@
+"""The app factory: settings in, a FastAPI app with its stores, handlers and routes out."""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+
+from service import lifecycle
+from service.metrics import MetricsMiddleware, RequestMetrics
+from service.problems import install_problem_handlers
+from service.routes import admin, checkpoints, datasets, health
+from service.settings import Settings
+from service.stores.blobs import blob_store_for_url
+from service.stores.metadata import metadata_store_for_url
+
+# Multipart framing and the small form fields ride on top of the file itself.
+FORM_OVERHEAD_BYTES = 1024 * 1024
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """Build the service; nothing touches the database until startup (lifespan)."""
+    settings = settings or Settings()
+    metadata_store = metadata_store_for_url(settings.db_url)
+    blob_store = blob_store_for_url(settings.blobs_url)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        lifecycle.start(settings, metadata_store, blob_store)
+        yield
+
+    app = FastAPI(
+        title="IMMP Zoo",
+        summary="Checkpoint registry, target uploads and learned merging of motion planners",
+        version="0.1.0",
+        lifespan=lifespan,
+        max_body_size=settings.max_upload_bytes + FORM_OVERHEAD_BYTES,
+    )
+    app.state.settings = settings
+    app.state.metadata_store = metadata_store
+    app.state.blob_store = blob_store
+    app.state.request_metrics = RequestMetrics()
+    app.add_middleware(MetricsMiddleware, metrics=app.state.request_metrics)
+    install_problem_handlers(app)
+    for module in (health, checkpoints, datasets, admin):
+        app.include_router(module.router)
+    return app

@@ -1,0 +1,155 @@
+"""The checkpoint registry: validate an upload fully, then write the blob, then the row."""
+
+from __future__ import annotations
+
+import json
+import math
+
+from pydantic import ValidationError
+
+from immp_core.checkpoints import CheckpointHeader, inspect_checkpoint_bytes
+from immp_core.models.registry import architectures
+from service.errors import InvalidInputError, PayloadTooLargeError
+from service.names import check_filename
+from service.schemas import CheckpointMetadata
+from service.stores.blobs import BlobStore
+from service.stores.metadata import CheckpointQuery, MetadataStore
+from service.stores.records import CheckpointRecord, NewCheckpoint, Page
+
+# First bytes of pickle protocol 2+ streams and of torch.save's zip container.
+PICKLE_MAGICS = (b"\x80\x02", b"\x80\x03", b"\x80\x04", b"\x80\x05", b"PK\x03\x04")
+METRIC_TOLERANCE = 1e-9
+
+
+def parse_metadata(text: str) -> CheckpointMetadata:
+    try:
+        raw = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InvalidInputError(f"metadata is not JSON: {exc}", code="invalid_metadata") from exc
+    if not isinstance(raw, dict):
+        raise InvalidInputError("metadata must be a JSON object", code="invalid_metadata")
+    try:
+        metadata = CheckpointMetadata.model_validate(raw)
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"{'.'.join(str(p) for p in e['loc']) or 'metadata'}: {e['msg']}" for e in exc.errors()
+        )
+        raise InvalidInputError(f"metadata: {problems}", code="invalid_metadata") from exc
+    if metadata.architecture not in architectures():
+        raise InvalidInputError(
+            f"unknown architecture '{metadata.architecture}' (known: {', '.join(architectures())})",
+            code="unknown_architecture",
+        )
+    return metadata
+
+
+def _disagreements(claimed: CheckpointMetadata, header: CheckpointHeader) -> list[str]:
+    found = {
+        "architecture": header.architecture,
+        "component": header.meta.component,
+        "domain": header.meta.domain,
+        "selection": header.meta.selection,
+        "epoch": header.meta.epoch,
+        "theta0_sha256": header.meta.theta0_sha256,
+    }
+    wrong = [
+        f"{field} {getattr(claimed, field)!r} != header {value!r}"
+        for field, value in found.items()
+        if getattr(claimed, field) != value
+    ]
+    header_metrics = header.meta.metrics
+    if set(claimed.metrics) != set(header_metrics) or any(
+        not math.isclose(claimed.metrics[k], header_metrics[k], rel_tol=METRIC_TOLERANCE)
+        for k in header_metrics
+    ):
+        wrong.append(f"metrics {claimed.metrics} != header {header_metrics}")
+    return wrong
+
+
+def _check_theta0(store: MetadataStore, header: CheckpointHeader) -> None:
+    """A non-init checkpoint must start from a theta_0 already in the registry."""
+    if header.meta.selection == "init":
+        return  # the core checked that the tensors hash to theta0_sha256
+    inits = store.list_checkpoints(
+        CheckpointQuery(selection="init", theta0_sha256=header.meta.theta0_sha256, limit=1)
+    ).items
+    if not inits:
+        raise InvalidInputError(
+            f"theta_0 {header.meta.theta0_sha256[:12]}... is not registered; upload the "
+            "'init' checkpoint of this pool first",
+            code="unknown_theta0",
+        )
+    if inits[0].architecture != header.architecture:
+        raise InvalidInputError(
+            f"theta_0 {inits[0].id} is a '{inits[0].architecture}' checkpoint, this one is "
+            f"'{header.architecture}'",
+            code="theta0_mismatch",
+        )
+
+
+def register_checkpoint(
+    store: MetadataStore,
+    blobs: BlobStore,
+    data: bytes,
+    metadata_text: str,
+    *,
+    filename: str | None,
+    max_bytes: int,
+) -> tuple[CheckpointRecord, bool]:
+    """Register an uploaded checkpoint; the flag is False when the same bytes were known."""
+    check_filename(filename)
+    claimed = parse_metadata(metadata_text)
+    if len(data) > max_bytes:
+        raise PayloadTooLargeError(f"checkpoint is {len(data)} bytes, the limit is {max_bytes}")
+    if data.startswith(PICKLE_MAGICS):
+        raise InvalidInputError(
+            "this is a pickle / torch.save file; only .safetensors checkpoints are accepted",
+            code="pickle_refused",
+        )
+    header = inspect_checkpoint_bytes(data, max_bytes)
+    wrong = _disagreements(claimed, header)
+    if wrong:
+        raise InvalidInputError(
+            "metadata disagrees with the file header: " + "; ".join(wrong),
+            code="metadata_mismatch",
+        )
+    existing = store.find_checkpoint(header.sha256)
+    if existing is not None:
+        return existing, False
+    _check_theta0(store, header)
+    # Blob before row: a crash in between leaves an orphan blob (swept at startup), never a
+    # row without its blob.
+    key = blobs.put(data)
+    return store.add_checkpoint(
+        NewCheckpoint(
+            sha256=header.sha256,
+            architecture=header.architecture,
+            component=header.meta.component,
+            domain=header.meta.domain,
+            selection=header.meta.selection,
+            epoch=header.meta.epoch,
+            metrics=header.meta.metrics,
+            theta0_sha256=header.meta.theta0_sha256,
+            size=header.size,
+            blob_key=key,
+        )
+    )
+
+
+def checkpoint_file(
+    store: MetadataStore, blobs: BlobStore, checkpoint_id: str
+) -> tuple[CheckpointRecord, bytes]:
+    record = store.get_checkpoint(checkpoint_id)
+    return record, blobs.get(record.blob_key)
+
+
+def list_pool(store: MetadataStore, query: CheckpointQuery) -> Page[CheckpointRecord]:
+    return store.list_checkpoints(query)
+
+
+def delete_checkpoint(store: MetadataStore, blobs: BlobStore, checkpoint_id: str) -> None:
+    """Row first, then blob: a crash in between leaves an orphan blob the sweep removes."""
+    record = store.delete_checkpoint(checkpoint_id)
+    # A dataset may hold the very same bytes (same sha256, same blob).
+    if record.blob_key not in store.referenced_blob_keys():
+        blobs.delete(record.blob_key)

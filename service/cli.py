@@ -1,0 +1,88 @@
+"""Service verbs of the `immp` command: `serve`, `db upgrade`, `token create`."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from service import schema
+from service.auth import create_token
+from service.settings import Settings
+from service.stores.metadata import metadata_store_for_url
+from service.stores.records import Role
+from service.stores.sql import create_sql_engine
+
+
+def _settings(args: argparse.Namespace) -> Settings:
+    # Only an explicit --data-dir overrides IMMP_DATA_DIR; the default comes from Settings.
+    overrides: dict[str, Any] = {} if args.data_dir is None else {"data_dir": args.data_dir}
+    return Settings(**overrides)
+
+
+def _data_dir_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--data-dir",
+        type=Path,
+        default=None,
+        help="folder of the SQLite file and blobs (default ./.immp, or IMMP_DATA_DIR)",
+    )
+
+
+def serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from service.app import create_app
+
+    settings = _settings(args)
+    settings.check_production()
+    # Checked here too so the refusal is one line naming the fix, not a startup traceback.
+    metadata_store_for_url(settings.db_url).verify_schema(settings.upgrade_command)
+    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level="info")
+    return 0
+
+
+def db_upgrade(args: argparse.Namespace) -> int:
+    settings = _settings(args)
+    engine = create_sql_engine(settings.db_url)
+    try:
+        schema.upgrade(engine)
+        revision = schema.current_revision(engine)
+    finally:
+        engine.dispose()
+    print(f"database {engine.url.render_as_string(hide_password=True)} at revision {revision}")
+    return 0
+
+
+def token_create(args: argparse.Namespace) -> int:
+    settings = _settings(args)
+    store = metadata_store_for_url(settings.db_url)
+    store.verify_schema(settings.upgrade_command)
+    role = Role.ADMIN if args.admin else Role.USER
+    secret, _record = create_token(store, args.name or role.value, role)
+    # Scripts capture this line: the token and nothing else.
+    print(secret)
+    return 0
+
+
+def register(subparsers: Any) -> None:
+    """Add `serve`, `db` and `token` to the `immp` command (entry point group `immp.cli`)."""
+    serve_parser = subparsers.add_parser("serve", help="run the model-zoo HTTP service")
+    serve_parser.add_argument("--host", default="127.0.0.1")
+    serve_parser.add_argument("--port", type=int, default=8000)
+    _data_dir_option(serve_parser)
+    serve_parser.set_defaults(handler=serve)
+
+    db_parser = subparsers.add_parser("db", help="database schema")
+    db_verbs = db_parser.add_subparsers(dest="db_verb", required=True)
+    upgrade_parser = db_verbs.add_parser("upgrade", help="migrate the schema to the latest version")
+    _data_dir_option(upgrade_parser)
+    upgrade_parser.set_defaults(handler=db_upgrade)
+
+    token_parser = subparsers.add_parser("token", help="API tokens")
+    token_verbs = token_parser.add_subparsers(dest="token_verb", required=True)
+    create_parser = token_verbs.add_parser("create", help="print a new bearer token")
+    create_parser.add_argument("--admin", action="store_true", help="an admin token")
+    create_parser.add_argument("--name", default=None, help="a label for the token")
+    _data_dir_option(create_parser)
+    create_parser.set_defaults(handler=token_create)

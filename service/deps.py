@@ -1,0 +1,52 @@
+"""What a route can ask for, as `Annotated` aliases (tests swap them via dependency_overrides)."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import Depends, Request
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
+from service.auth import authenticate, require_role
+from service.settings import Settings
+from service.stores.blobs import BlobStore
+from service.stores.metadata import MetadataStore
+from service.stores.records import Role, TokenRecord
+
+# auto_error=False: a missing token is our own 401 problem, not FastAPI's 403 body.
+_bearer = HTTPBearer(auto_error=False, description="`immp token create [--admin]`")
+
+
+def get_settings(request: Request) -> Settings:
+    settings: Settings = request.app.state.settings
+    return settings
+
+
+def get_metadata_store(request: Request) -> MetadataStore:
+    store: MetadataStore = request.app.state.metadata_store
+    return store
+
+
+def get_blob_store(request: Request) -> BlobStore:
+    store: BlobStore = request.app.state.blob_store
+    return store
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+MetadataStoreDep = Annotated[MetadataStore, Depends(get_metadata_store)]
+BlobStoreDep = Annotated[BlobStore, Depends(get_blob_store)]
+Credentials = Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
+
+
+def get_user_token(store: MetadataStoreDep, credentials: Credentials) -> TokenRecord:
+    return authenticate(store, None if credentials is None else credentials.credentials)
+
+
+UserToken = Annotated[TokenRecord, Depends(get_user_token)]
+
+
+def get_admin_token(token: UserToken) -> TokenRecord:
+    return require_role(token, Role.ADMIN)
+
+
+AdminToken = Annotated[TokenRecord, Depends(get_admin_token)]

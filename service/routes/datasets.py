@@ -1,0 +1,43 @@
+"""`POST /datasets`, `GET /datasets/{id}`."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, File, Form, Response, UploadFile, status
+
+from service import datasets
+from service.deps import BlobStoreDep, MetadataStoreDep, SettingsDep, UserToken
+from service.schemas import DatasetOut
+
+router = APIRouter(tags=["datasets"])
+
+
+@router.post("/datasets", status_code=status.HTTP_201_CREATED)
+def upload_dataset(
+    file: Annotated[UploadFile, File(description="CSV with columns frame,agent_id,x,y[,role]")],
+    name: Annotated[str, Form()],
+    fps: Annotated[float, Form(description="frame rate of the `frame` column")],
+    response: Response,
+    store: MetadataStoreDep,
+    blobs: BlobStoreDep,
+    settings: SettingsDep,
+    _token: UserToken,
+) -> DatasetOut:
+    """Register a target recording; answers the samples per time split."""
+    record = datasets.register_dataset(
+        store,
+        blobs,
+        file.file.read(settings.max_upload_bytes + 1),
+        name=name,
+        fps=fps,
+        filename=file.filename,
+        max_bytes=settings.max_upload_bytes,
+    )
+    response.headers["Location"] = f"/datasets/{record.id}"
+    return DatasetOut.of(record)
+
+
+@router.get("/datasets/{dataset_id}")
+def get_dataset(dataset_id: str, store: MetadataStoreDep, _token: UserToken) -> DatasetOut:
+    return DatasetOut.of(store.get_dataset(dataset_id))

@@ -1,8 +1,9 @@
 """Domains: named sets of recordings with train / val / test splits, cached as samples.
 
 - `ethucy-wo-<scene>`: a leave-one-scene-out source (the Social-GAN folder `<scene>`):
-  train / val = the other scenes' train / val files; test = the held-out scene itself
-  (never read by pre-merging, which uses train and val only).
+  train = the other scenes' train files; their val files are each cut in time into val
+  (first half) and test (second half). The held-out scene is not in it at all, so the
+  set can serve as a source for that scene.
 - `<scene>` (eth, hotel, univ, zara1, zara2): a single scene as a target; each of its
   recordings is cut in time into train / val / test (60 / 20 / 20 % of its steps).
 - `thor`: both THÖR runs, each cut in time like a scene target.
@@ -27,13 +28,14 @@ import numpy as np
 from immp_core.data.crowdnav import read_crowdnav
 from immp_core.data.readers.ethucy import read_ethucy
 from immp_core.data.readers.thor import read_thor
-from immp_core.data.samples import SampleSet, build_samples, concat
+from immp_core.data.samples import SampleSet, build_samples
 from immp_core.data.tracks import GridTracks, Tracks, to_grid
 from immp_core.errors import UnknownNameError
 
 SPLITS = ("train", "val", "test")
 TIME_FRACTIONS = (0.6, 0.2, 0.2)
 EPISODE_FRACTIONS = (0.8, 0.1, 0.1)
+HELD_OUT_FRACTIONS = (0.0, 0.5, 0.5)  # a source's val files -> (unused, val, test)
 SCENES = ("eth", "hotel", "univ", "zara1", "zara2")
 # Bump when the sample builder changes, so every cache entry is rebuilt.
 SAMPLES_VERSION = "1"
@@ -63,6 +65,13 @@ class Domain:
     def all_files(self) -> set[str]:
         return {f for files in self.files.values() for f in files}
 
+    def recordings(self) -> set[str]:
+        """Identities of the recordings it reads (a scene's train/val parts are that scene)."""
+        return {
+            Path(f).name.split(".")[0].removesuffix("_train").removesuffix("_val")
+            for f in self.all_files()
+        }
+
 
 def _one(read: Callable[[Path], Tracks]) -> Callable[[Path], list[Tracks]]:
     return lambda path: [read(path)]
@@ -87,7 +96,7 @@ def _registry() -> dict[str, Domain]:
         domains[f"ethucy-wo-{scene}"] = Domain(
             f"ethucy-wo-{scene}",
             "source",
-            {split: _ethucy(folder[split]) for split in SPLITS},
+            {"train": _ethucy(folder["train"]), "held_out": _ethucy(folder["val"])},
             _one(read_ethucy),
         )
         domains[scene] = Domain(scene, "scene", {"all": _ethucy(folder["test"])}, _one(read_ethucy))
@@ -115,13 +124,13 @@ def get_domain(name: str) -> Domain:
 
 
 def sources_for(target: str) -> list[str]:
-    """Every leave-one-out set or other domain that shares no file with `target`."""
-    target_files = get_domain(target).all_files()
+    """Every leave-one-out set or other domain that shares no recording with `target`."""
+    target_recordings = get_domain(target).recordings()
     return [
         d.name
         for d in _registry().values()
         if d.kind != "scene" or d.name == "thor"
-        if d.name != target and not (d.all_files() & target_files)
+        if d.name != target and not (d.recordings() & target_recordings)
     ]
 
 
@@ -157,16 +166,10 @@ def _split_episodes(episodes: Sequence[Tracks]) -> dict[str, SampleSet]:
 def _build(domain: Domain) -> dict[str, SampleSet]:
     root = data_root()
     if domain.kind == "source":
-        return {
-            split: concat(
-                [
-                    build_samples([to_grid(t)])
-                    for f in domain.files[split]
-                    for t in domain.reader(root / f)
-                ]
-            )
-            for split in SPLITS
-        }
+        train = [to_grid(t) for f in domain.files["train"] for t in domain.reader(root / f)]
+        held_out = [t for f in domain.files["held_out"] for t in domain.reader(root / f)]
+        halves = split_tracks(held_out, HELD_OUT_FRACTIONS)
+        return {"train": build_samples(train), "val": halves["val"], "test": halves["test"]}
     recordings = [t for f in domain.files["all"] for t in domain.reader(root / f)]
     if domain.kind == "episodes":
         return _split_episodes(recordings)

@@ -24,6 +24,10 @@ from immp_core.data.tracks import GridTracks
 
 MIN_HEADING_DISPLACEMENT = 0.2  # metres over the observed past
 MIN_EGO_OBSERVED = 2  # an ego needs a velocity, so at least two observed points
+# Each ego keeps its nearest neighbours (distance at their last observed point): this
+# bounds memory on dense crowds (univ has ~50 people in view) while a batch still pads
+# only to its own largest neighbourhood.
+MAX_NEIGHBORS = 32
 
 
 @dataclass
@@ -125,7 +129,7 @@ def build_samples(recordings: Sequence[GridTracks], stride: int = 1) -> SampleSe
     `MIN_EGO_OBSERVED` or more observed steps, and at every future step (the training
     target must be complete). If a recording marks robots, only robots are egos;
     otherwise every agent takes a turn. Neighbours are all other agents observed at
-    least once in the past window; their absent steps are masked.
+    least once in the past window (the `MAX_NEIGHBORS` nearest); absent steps are masked.
     """
     window = OBS_STEPS + PRED_STEPS
     parts: dict[str, list[np.ndarray]] = {f.name: [] for f in fields(SampleSet)}
@@ -148,18 +152,17 @@ def build_samples(recordings: Sequence[GridTracks], stride: int = 1) -> SampleSe
             ego_past_world = np.swapaxes(pos[:OBS_STEPS, egos], 0, 1)
             ego_mask = present[:OBS_STEPS, egos].T
             origin, heading = ego_frame(ego_past_world, ego_mask)
-            for k, ego in enumerate(egos):
-                others = observed[observed != ego]
-                o, h = origin[k : k + 1], heading[k : k + 1]
-                world = np.swapaxes(pos[:, others], 0, 1)  # (K, 20, 2)
-                local = to_local(world[None], o, h)[0] if len(others) else world
-                mask = present[:, others].T
-                local = np.where(mask[..., None], local, 0.0)
-                parts["neighbor_past"].append(local[:, :OBS_STEPS].astype(np.float32))
-                parts["neighbor_future"].append(local[:, OBS_STEPS:].astype(np.float32))
-                parts["neighbor_past_mask"].append(mask[:, :OBS_STEPS])
-                parts["neighbor_future_mask"].append(mask[:, OBS_STEPS:])
-                counts.append(np.array([len(others)]))
+            # Every observed agent in every ego's frame at once, then drop each ego itself.
+            world = np.swapaxes(pos[:, observed], 0, 1)  # (O, 20, 2)
+            local = to_local(np.broadcast_to(world, (len(egos), *world.shape)), origin, heading)
+            keep = _nearest_neighbors(local, present[:OBS_STEPS, observed], observed, egos)
+            mask = np.broadcast_to(present[:, observed].T, (*keep.shape, window))[keep]
+            local = np.where(mask[..., None], local[keep], 0.0)
+            parts["neighbor_past"].append(local[:, :OBS_STEPS].astype(np.float32))
+            parts["neighbor_future"].append(local[:, OBS_STEPS:].astype(np.float32))
+            parts["neighbor_past_mask"].append(mask[:, :OBS_STEPS])
+            parts["neighbor_future_mask"].append(mask[:, OBS_STEPS:])
+            counts.append(keep.sum(1))
             ego_world = np.swapaxes(pos[:, egos], 0, 1)
             ego_local = to_local(ego_world, origin, heading)
             parts["ego_past"].append(
@@ -173,6 +176,18 @@ def build_samples(recordings: Sequence[GridTracks], stride: int = 1) -> SampleSe
             parts["ego_id"].append(rec.agent_ids[egos].astype(np.int64))
             parts["start_step"].append(np.full(len(egos), start, dtype=np.int32))
     return _assemble(parts, counts)
+
+
+def _nearest_neighbors(
+    local: np.ndarray, past_present: np.ndarray, observed: np.ndarray, egos: np.ndarray
+) -> np.ndarray:
+    """(E, O) True where observed agent o is one of ego e's MAX_NEIGHBORS nearest others."""
+    last = OBS_STEPS - 1 - np.argmax(past_present[::-1], axis=0)  # (O,) last observed step
+    at_last = local[:, np.arange(len(observed)), last]  # (E, O, 2)
+    distance = np.hypot(at_last[..., 0], at_last[..., 1])
+    distance[observed[None, :] == egos[:, None]] = np.inf
+    rank = np.argsort(np.argsort(distance, axis=1, kind="stable"), axis=1)
+    return (rank < MAX_NEIGHBORS) & np.isfinite(distance)
 
 
 def _assemble(parts: dict[str, list[np.ndarray]], counts: list[np.ndarray]) -> SampleSet:

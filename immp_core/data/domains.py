@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import cache
@@ -211,9 +212,12 @@ def load_domain(name: str, *, use_cache: bool = True) -> dict[str, SampleSet]:
             for split, samples in splits.items()
             for key, value in samples.to_arrays().items()
         }
-        temporary = path.with_suffix(".tmp.npz")
-        np.savez(temporary, **arrays)
-        temporary.replace(path)
+        # A private temporary name, then an atomic rename: concurrent builders never
+        # read a half-written cache entry.
+        handle, temporary = tempfile.mkstemp(dir=path.parent, suffix=".partial")
+        with os.fdopen(handle, "wb") as stream:
+            np.savez(stream, **arrays)  # type: ignore[arg-type]  # numpy's stub types **kwds too narrowly
+        Path(temporary).replace(path)
     return splits
 
 

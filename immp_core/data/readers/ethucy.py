@@ -21,6 +21,10 @@ def read_ethucy(path: str | Path) -> Tracks:
     rows.check_unique("frame", values["frame"], "ped_id", values["ped_id"])
     rows.check_enough()
     return Tracks(
-        values["ped_id"], values["frame"] / FRAMES_PER_SECOND, values["x"], values["y"],
-        frozenset(), Path(path).name,
+        values["ped_id"],
+        values["frame"] / FRAMES_PER_SECOND,
+        values["x"],
+        values["y"],
+        frozenset(),
+        Path(path).name,
     )

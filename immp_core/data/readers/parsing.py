@@ -96,12 +96,15 @@ class Rows:
             if len(fields) < width:
                 raise DataFormatError(
                     f"too few fields: {len(fields)} of {width} ({', '.join(columns)})",
-                    file=file, line=number, field=columns[len(fields)],
+                    file=file,
+                    line=number,
+                    field=columns[len(fields)],
                 )
             if len(fields) > width:
                 raise DataFormatError(
                     f"too many fields: {len(fields)}, expected {width} ({', '.join(columns)})",
-                    file=file, line=number,
+                    file=file,
+                    line=number,
                 )
         lines = np.fromiter((number for number, _ in numbered), np.int64, len(numbered))
         values = tuple(zip(*(fields for _, fields in numbered), strict=True))
@@ -147,7 +150,8 @@ class Rows:
         pick = candidates[np.argmin(order[candidates + 1])]
         row, twin = int(order[pick + 1]), int(order[pick])
         raise self.error(
-            row, agent_column,
+            row,
+            agent_column,
             f"duplicate row for agent {int(agent[row])} at {time_column} "
             f"{self.values[self.columns.index(time_column)][row]}: "
             f"already on line {int(self.lines[twin])}",
@@ -164,7 +168,8 @@ class Rows:
             first = int(first_rows[inverse[row]])
             roles = self.text(role_column)
             raise self.error(
-                row, role_column,
+                row,
+                role_column,
                 f"agent {int(agent[row])} is {str(roles[row])!r} here but {str(roles[first])!r} "
                 f"on line {int(self.lines[first])}: an agent cannot change between robot and human",
             )

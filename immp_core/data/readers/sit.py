@@ -17,13 +17,15 @@ def read_sit(path: str | Path) -> Tracks:
     file = str(path)
     rows = Rows.build(whitespace_fields(load_text(path, file)), COLUMNS, file)
     # Yaw is unused, but a non-number there still means a broken file.
-    values = rows.convert(
-        {"frame": "int", "id": "int", "x": "float", "y": "float", "yaw": "float"}
-    )
+    values = rows.convert({"frame": "int", "id": "int", "x": "float", "y": "float", "yaw": "float"})
     rows.check_unique("frame", values["frame"], "id", values["id"])
     robot_ids = rows.robot_ids(values["id"], rows.text("class") == ROBOT_CLASS, "class")
     rows.check_enough()
     return Tracks(
-        values["id"], values["frame"] / FRAMES_PER_SECOND, values["x"], values["y"],
-        robot_ids, Path(path).name,
+        values["id"],
+        values["frame"] / FRAMES_PER_SECOND,
+        values["x"],
+        values["y"],
+        robot_ids,
+        Path(path).name,
     )

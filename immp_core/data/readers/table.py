@@ -67,7 +67,8 @@ def _check_header(header: list[str], line: int, name: str) -> tuple[str, ...]:
         raise DataFormatError(
             f"no header row: the first line must name the columns "
             f"{','.join(REQUIRED_COLUMNS)}[,{ROLE_COLUMN}], got {','.join(header)!r}{hint}",
-            file=name, line=line,
+            file=name,
+            line=line,
         )
     for position, column in enumerate(header):
         if column in header[:position]:
@@ -75,7 +76,9 @@ def _check_header(header: list[str], line: int, name: str) -> tuple[str, ...]:
         if column not in allowed:
             raise DataFormatError(
                 f"unknown column (allowed: {', '.join(allowed)})",
-                file=name, line=line, field=column,
+                file=name,
+                line=line,
+                field=column,
             )
     for column in REQUIRED_COLUMNS:
         if column not in header:

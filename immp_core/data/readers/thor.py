@@ -19,13 +19,23 @@ def read_thor(path: str | Path) -> Tracks:
     file = str(path)
     rows = Rows.build(csv_fields(load_text(path, file), file), COLUMNS, file)
     # Speed and angle are unused, but a non-number there still means a broken file.
-    values = rows.convert({
-        "time_s": "float", "person_id": "int", "x_m": "float", "y_m": "float",
-        "speed_m_s": "float", "motion_angle_rad": "float",
-    })
+    values = rows.convert(
+        {
+            "time_s": "float",
+            "person_id": "int",
+            "x_m": "float",
+            "y_m": "float",
+            "speed_m_s": "float",
+            "motion_angle_rad": "float",
+        }
+    )
     rows.check_unique("time_s", values["time_s"], "person_id", values["person_id"])
     rows.check_enough()
     return Tracks(
-        values["person_id"], values["time_s"], values["x_m"], values["y_m"],
-        frozenset(), Path(path).name,
+        values["person_id"],
+        values["time_s"],
+        values["x_m"],
+        values["y_m"],
+        frozenset(),
+        Path(path).name,
     )

@@ -1,0 +1,310 @@
+"""Fixtures for service tests: migrated data dirs, real servers on 127.0.0.1, tokens, tiny
+real checkpoints and target tables cut from the shipped ETH-UCY files.
+
+- `service_env` / `module_service_env`: a migrated data dir with a real SQLite file, the
+  app, a real uvicorn server in a thread on a free port, an httpx client, an admin and a
+  user token, and `snapshot()` of every row and blob file (for "nothing changed" checks).
+- `spawn_server(data_dir)`: `immp serve` in a subprocess (kill it to test restarts).
+- `tiny_models`: a seeded theta_0 of a tiny real backbone and members derived from it.
+- `upload_parts(ckpt, ...)`: the multipart `files`/`data` of a `POST /checkpoints`.
+- `eth_table(lines)`: CSV bytes `frame,agent_id,x,y` from `biwi_hotel.txt` (25 fps).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import socket
+import sqlite3
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+import torch
+import uvicorn
+
+from immp_core.checkpoints import (
+    SHARED_DOMAIN,
+    Checkpoint,
+    CheckpointMeta,
+    checkpoint_to_bytes,
+    state_sha256,
+)
+from immp_core.models.registry import build
+from service import schema
+from service.app import create_app
+from service.auth import create_token
+from service.settings import Settings
+from service.stores.records import Role
+from service.stores.sql import create_sql_engine
+
+REPO = Path(__file__).resolve().parents[2]
+ETH_HOTEL = REPO / "data" / "eth_ucy" / "files" / "biwi_hotel.txt"
+ETH_FPS = 25.0  # ETH-UCY frame numbers count at 25 fps (annotated every 10th frame)
+TEST_MAX_UPLOAD = 512 * 1024
+TABLES = ("checkpoints", "datasets", "merge_jobs", "models", "tokens")
+TINY_ARCHITECTURE = "gametheoretic"
+TINY_CONFIG = {"hidden": 8}
+TINY_COMPONENT = "planner"
+
+
+def migrated_settings(data_dir: Path, **overrides: Any) -> Settings:
+    """Settings for `data_dir`, its SQLite file upgraded to the head revision."""
+    settings = Settings(data_dir=data_dir, max_upload_bytes=TEST_MAX_UPLOAD, **overrides)
+    engine = create_sql_engine(settings.db_url)
+    schema.upgrade(engine)
+    engine.dispose()
+    return settings
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+@contextmanager
+def running_server(app: Any) -> Iterator[str]:
+    """The app behind a real uvicorn server in a thread on 127.0.0.1; yields its base URL."""
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=0, log_level="warning"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 20
+    while not server.started:
+        if not thread.is_alive() or time.monotonic() > deadline:
+            raise RuntimeError("uvicorn did not start")
+        time.sleep(0.01)
+    port = server.servers[0].sockets[0].getsockname()[1]
+    try:
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        server.should_exit = True
+        thread.join(timeout=20)
+
+
+def snapshot(settings: Settings) -> dict[str, Any]:
+    """Every row of every table and every file under the data dir's blob folder."""
+    db_path = settings.db_url.removeprefix("sqlite:///")
+    with sqlite3.connect(f"file:{db_path}?mode=ro", uri=True) as conn:
+        rows = {t: sorted(map(repr, conn.execute(f"SELECT * FROM {t}"))) for t in TABLES}
+    conn.close()
+    blob_root = Path(settings.blobs_url.removeprefix("file://"))
+    files = (
+        sorted(
+            (str(p.relative_to(blob_root)), hashlib.sha256(p.read_bytes()).hexdigest())
+            for p in blob_root.rglob("*")
+            if p.is_file()
+        )
+        if blob_root.exists()
+        else []
+    )
+    return {"rows": rows, "blobs": files}
+
+
+@dataclass
+class ServiceEnv:
+    settings: Settings
+    app: Any
+    url: str
+    http: httpx.Client
+    admin_token: str
+    user_token: str
+
+    def auth(self, token: str | None = None) -> dict[str, str]:
+        return {"Authorization": f"Bearer {token or self.user_token}"}
+
+    @property
+    def admin(self) -> dict[str, str]:
+        return self.auth(self.admin_token)
+
+    def snapshot(self) -> dict[str, Any]:
+        return snapshot(self.settings)
+
+
+@contextmanager
+def service_running(data_dir: Path) -> Iterator[ServiceEnv]:
+    settings = migrated_settings(data_dir)
+    app = create_app(settings)
+    store = app.state.metadata_store
+    admin_token, _ = create_token(store, "test-admin", Role.ADMIN)
+    user_token, _ = create_token(store, "test-user", Role.USER)
+    with running_server(app) as url, httpx.Client(base_url=url, timeout=60) as http:
+        yield ServiceEnv(settings, app, url, http, admin_token, user_token)
+
+
+@pytest.fixture
+def service_env(tmp_path: Path) -> Iterator[ServiceEnv]:
+    with service_running(tmp_path / "immp") as env:
+        yield env
+
+
+@pytest.fixture(scope="module")
+def module_service_env(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServiceEnv]:
+    with service_running(tmp_path_factory.mktemp("service") / "immp") as env:
+        yield env
+
+
+@dataclass
+class ServerProcess:
+    """`immp serve` in a child process; `kill()` is a crash, `stop()` a clean shutdown."""
+
+    process: subprocess.Popen[bytes]
+    url: str
+    log_path: Path
+
+    def wait_ready(self, timeout: float = 60) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.process.poll() is not None:
+                raise RuntimeError(f"server exited: {self.log_path.read_text()}")
+            try:
+                if httpx.get(f"{self.url}/readyz", timeout=2).status_code == 200:
+                    return
+            except httpx.TransportError:
+                pass
+            time.sleep(0.1)
+        raise RuntimeError(f"server not ready: {self.log_path.read_text()}")
+
+    def kill(self) -> None:
+        self.process.kill()
+        self.process.wait(timeout=30)
+
+    def stop(self) -> None:
+        self.process.terminate()
+        self.process.wait(timeout=30)
+
+    def log(self) -> str:
+        return self.log_path.read_text()
+
+
+@pytest.fixture
+def spawn_server(tmp_path: Path) -> Iterator[Callable[..., ServerProcess]]:
+    """Start `immp serve --data-dir DIR` on a free port; every child is stopped at teardown."""
+    started: list[ServerProcess] = []
+
+    def spawn(
+        data_dir: Path, *, wait: bool = True, env: dict[str, str] | None = None
+    ) -> ServerProcess:
+        port = free_port()
+        log_path = tmp_path / f"server-{port}.log"
+        command = [
+            sys.executable,
+            "-m",
+            "immp_core.cli",
+            "serve",
+            "--port",
+            str(port),
+            "--data-dir",
+            str(data_dir),
+        ]
+        with open(log_path, "wb") as log:
+            process = subprocess.Popen(
+                command,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                cwd=REPO,
+                env={**os.environ, "IMMP_MAX_UPLOAD_BYTES": str(TEST_MAX_UPLOAD), **(env or {})},
+            )
+        server = ServerProcess(process, f"http://127.0.0.1:{port}", log_path)
+        started.append(server)
+        if wait:
+            server.wait_ready()
+        return server
+
+    yield spawn
+    for server in started:
+        if server.process.poll() is None:
+            server.stop()
+
+
+@dataclass
+class TinyModels:
+    """A seeded theta_0 of a tiny real backbone and members that start from it."""
+
+    theta0: Checkpoint
+    _members: dict[tuple[str, str, int | None, int], Checkpoint] = field(default_factory=dict)
+
+    @property
+    def theta0_sha256(self) -> str:
+        return self.theta0.meta.theta0_sha256
+
+    def member(
+        self, domain: str, selection: str = "best_ade", epoch: int | None = 5, seed: int = 0
+    ) -> Checkpoint:
+        """theta_0 plus a seeded small step, as if trained on `domain`."""
+        key = (domain, selection, epoch, seed)
+        if key not in self._members:
+            generator = torch.Generator().manual_seed(seed + 7919 * len(domain) + (epoch or 0))
+            state = {
+                name: tensor + 0.01 * torch.randn(tensor.shape, generator=generator)
+                if tensor.is_floating_point()
+                else tensor.clone()
+                for name, tensor in self.theta0.state.items()
+            }
+            metrics = {"ade": 0.5 + seed / 100, "fde": 1.0, "cr": 0.01, "mr": 0.3}
+            meta = CheckpointMeta(
+                TINY_COMPONENT, domain, selection, epoch, metrics, self.theta0_sha256
+            )
+            self._members[key] = Checkpoint(TINY_ARCHITECTURE, dict(TINY_CONFIG), meta, state)
+        return self._members[key]
+
+
+def _upload_parts(
+    ckpt: Checkpoint,
+    *,
+    filename: str = "model.safetensors",
+    data: bytes | None = None,
+    **metadata_changes: Any,
+) -> dict[str, Any]:
+    """httpx keyword arguments (`files`, `data`) of a `POST /checkpoints` for `ckpt`."""
+    metadata = {
+        "architecture": ckpt.architecture,
+        "component": ckpt.meta.component,
+        "domain": ckpt.meta.domain,
+        "selection": ckpt.meta.selection,
+        "epoch": ckpt.meta.epoch,
+        "metrics": ckpt.meta.metrics,
+        "theta0_sha256": ckpt.meta.theta0_sha256,
+        **metadata_changes,
+    }
+    body = checkpoint_to_bytes(ckpt) if data is None else data
+    return {"files": {"file": (filename, body)}, "data": {"metadata": json.dumps(metadata)}}
+
+
+@pytest.fixture(scope="session")
+def upload_parts() -> Callable[..., dict[str, Any]]:
+    """`upload_parts(ckpt, filename=..., data=..., **metadata_changes)` -> httpx kwargs."""
+    return _upload_parts
+
+
+@pytest.fixture(scope="session")
+def tiny_models() -> TinyModels:
+    torch.manual_seed(0)
+    model = build(TINY_ARCHITECTURE, TINY_CONFIG)
+    state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    meta = CheckpointMeta(TINY_COMPONENT, SHARED_DOMAIN, "init", None, {}, state_sha256(state))
+    return TinyModels(Checkpoint(TINY_ARCHITECTURE, model.config_dict(), meta, state))
+
+
+def eth_table_bytes(lines: int, start: int = 0) -> bytes:
+    """`lines` rows of biwi_hotel.txt from row `start` as an upload CSV (frame at 25 fps)."""
+    raw = ETH_HOTEL.read_text().splitlines()[start : start + lines]
+    rows = []
+    for line in raw:
+        frame, agent, x, y = line.split()
+        rows.append(f"{int(float(frame))},{int(float(agent))},{x},{y}")
+    return ("frame,agent_id,x,y\n" + "\n".join(rows) + "\n").encode()
+
+
+@pytest.fixture(scope="session")
+def eth_table() -> Callable[..., bytes]:
+    return eth_table_bytes

@@ -1,0 +1,65 @@
+"""Alembic is the schema: empty -> head -> base on a fresh SQLite file, and it matches the ORM."""
+
+from __future__ import annotations
+
+import sqlite3
+from pathlib import Path
+
+import pytest
+from alembic.autogenerate import compare_metadata
+from alembic.runtime.migration import MigrationContext
+
+from service import schema
+from service.errors import SchemaOutOfDateError
+from service.stores.orm import Base
+from service.stores.sql import create_sql_engine
+
+TABLES = {"checkpoints", "datasets", "merge_jobs", "models", "tokens"}
+
+
+def tables(db: Path) -> set[str]:
+    with sqlite3.connect(db) as conn:
+        names = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+    conn.close()
+    return names - {"alembic_version"}
+
+
+def test_upgrade_to_head_then_downgrade_to_base(tmp_path: Path) -> None:
+    db = tmp_path / "immp.db"
+    engine = create_sql_engine(f"sqlite:///{db}")
+    assert schema.current_revision(engine) is None
+    with pytest.raises(SchemaOutOfDateError, match="immp db upgrade"):
+        schema.verify_schema(engine)
+
+    schema.upgrade(engine)
+    assert schema.current_revision(engine) == schema.head_revision()
+    assert tables(db) == TABLES
+    schema.verify_schema(engine)
+    with engine.connect() as conn:
+        # The ORM classes and the migrations describe the same schema, column for column.
+        assert compare_metadata(MigrationContext.configure(conn), Base.metadata) == []
+
+    schema.downgrade(engine, "base")
+    assert schema.current_revision(engine) is None
+    assert tables(db) == set()
+    engine.dispose()
+
+
+def test_sqlite_connections_get_wal_busy_timeout_and_foreign_keys(tmp_path: Path) -> None:
+    engine = create_sql_engine(f"sqlite:///{tmp_path / 'sub' / 'immp.db'}")
+    with engine.connect() as conn:
+        assert conn.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+        assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
+        assert conn.exec_driver_sql("PRAGMA busy_timeout").scalar() >= 1000
+    engine.dispose()
+
+
+def test_foreign_keys_are_enforced(tmp_path: Path) -> None:
+    engine = create_sql_engine(f"sqlite:///{tmp_path / 'immp.db'}")
+    schema.upgrade(engine)
+    with pytest.raises(Exception, match="FOREIGN KEY"), engine.begin() as conn:
+        conn.exec_driver_sql(
+            "INSERT INTO models (id, checkpoint_id, lineage, metrics, created_at) "
+            "VALUES ('m', 'no-such-checkpoint', '{}', '{}', '2026-01-01 00:00:00')"
+        )
+    engine.dispose()

@@ -1,0 +1,70 @@
+"""Closed-form merges: theta_0 + lambda * combine(tau), lambda picked on target validation.
+
+Averaging, task arithmetic and TIES are configurations of this one class: each brings
+its `combine` (a rule mapping the (P, N) block of all task vectors to one (N,) vector)
+and its lambda candidates. Every candidate is scored by the planner's own L_total on the
+target validation split and the lowest wins; with a single candidate nothing is chosen.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import torch
+
+from immp_core.merge.context import MergeContext, MethodOutput
+from immp_core.merge.registry import MergeMethod, MethodParameter
+
+Combine = Callable[[torch.Tensor, dict[str, Any]], torch.Tensor]
+LambdaCandidates = Callable[[int, dict[str, Any]], list[float]]
+
+
+class ClosedFormMerge(MergeMethod):
+    learned = False
+
+    def __init__(
+        self,
+        name: str,
+        summary: str,
+        reference: str,
+        parameters: tuple[MethodParameter, ...],
+        combine: Combine,
+        lambdas: LambdaCandidates,
+    ) -> None:
+        self.name, self.summary, self.reference = name, summary, reference
+        self.parameters = parameters
+        self.combine = combine
+        self.lambdas = lambdas
+
+    def run(self, context: MergeContext, params: dict[str, Any]) -> MethodOutput:
+        # Whole-model grouping: every rule here works per scalar, and TIES trims per checkpoint.
+        vectors = context.task_vectors("model")
+        combined = self.combine(vectors.blocks["model"].tau, params)
+        candidates = self.lambdas(context.pool_size, params)
+        context.progress.plan(len(candidates))
+        history: list[dict[str, Any]] = []
+        best: tuple[float, float] | None = None
+        for scale in candidates:
+            context.progress.check()
+            val_loss = context.val_loss(vectors.assemble({"model": scale * combined}))
+            history.append({"phase": "select", "lambda": scale, "val_loss": val_loss})
+            if best is None or val_loss < best[0]:
+                best = (val_loss, scale)
+            context.progress.advance(val_loss)
+        assert best is not None  # every method offers at least one candidate
+        best_loss, best_scale = best
+        return MethodOutput(
+            parameters=vectors.assemble({"model": best_scale * combined}),
+            weights=None,
+            history=history,
+            selected={"lambda": best_scale, "val_loss": best_loss},
+        )
+
+
+def log_grid(high: float, low: float, size: int) -> list[float]:
+    """`size` values from `high` down to `low`, evenly spaced in log scale, no repeats."""
+    if size == 1 or high == low:
+        return [high]
+    ratio = (low / high) ** (1.0 / (size - 1))
+    return [high * ratio**i for i in range(size)]

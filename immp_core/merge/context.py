@@ -1,0 +1,154 @@
+"""What every merge method works with: the pool, the target splits, one model to call, progress."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from torch.func import functional_call
+
+from immp_core.checkpoints import Checkpoint
+from immp_core.data.batch import Batch, iterate_batches
+from immp_core.data.samples import SampleSet
+from immp_core.errors import OperationCancelledError
+from immp_core.merge.task_vectors import TaskVectors, parameter_groups
+from immp_core.merge.validation import mean_loss
+from immp_core.models.base import Planner
+
+ProgressCallback = Callable[[float, float | None], None]
+StopCallback = Callable[[], bool]
+
+
+class Progress:
+    """Counts work units, reports (fraction, loss), and stops between units when asked."""
+
+    def __init__(self, callback: ProgressCallback | None, should_stop: StopCallback | None) -> None:
+        self.callback = callback
+        self.should_stop = should_stop
+        self.total = 1
+        self.done = 0
+
+    def plan(self, total: int) -> None:
+        self.total, self.done = max(1, total), 0
+
+    def check(self) -> None:
+        if self.should_stop is not None and self.should_stop():
+            raise OperationCancelledError("merge cancelled on request")
+
+    def advance(self, loss: torch.Tensor | float | None = None, units: int = 1) -> None:
+        self.done = min(self.total, self.done + units)
+        if self.callback is not None:
+            self.callback(self.done / self.total, None if loss is None else float(loss))
+
+    def finish(self, loss: float | None) -> None:
+        self.done = self.total
+        if self.callback is not None:
+            self.callback(1.0, loss)
+
+
+class _StageLoss(nn.Module):
+    """Lets `functional_call` run a planner's `loss` (it only calls `forward`)."""
+
+    def __init__(self, planner: Planner) -> None:
+        super().__init__()
+        self.planner = planner
+
+    def forward(self, batch: Batch, stage: str) -> torch.Tensor:
+        return self.planner.loss(batch, stage)
+
+
+@dataclass
+class MethodOutput:
+    """A method's answer: merged parameters, learned weights (None if closed-form), history."""
+
+    parameters: dict[str, torch.Tensor]
+    weights: dict[str, dict[str, float]] | None
+    history: list[dict[str, Any]]
+    selected: dict[str, Any] = field(default_factory=dict)  # e.g. the lambda picked
+
+
+@dataclass
+class MergeContext:
+    """The inputs of one merge; `model` holds theta_0 and is only ever called functionally."""
+
+    theta0: Checkpoint
+    members: list[Checkpoint]
+    labels: list[str]
+    model: Planner
+    train: SampleSet
+    val: SampleSet
+    device: torch.device
+    progress: Progress
+    batch_size: int
+    max_neighbors: int | None
+    seed: int
+
+    def __post_init__(self) -> None:
+        self._loss_module = _StageLoss(self.model)
+        parameter_names = {name for name, _ in self.model.named_parameters()}
+        # Buffers (if a backbone has any) are not merged: they stay theta_0's.
+        self.buffers = {
+            name: tensor.to(self.device)
+            for name, tensor in self.theta0.state.items()
+            if name not in parameter_names
+        }
+
+    @property
+    def pool_size(self) -> int:
+        return len(self.members)
+
+    @property
+    def stage(self) -> str:
+        """The stage whose loss is L_total, the objective every method selects with."""
+        return self.model.stages[-1]
+
+    def task_vectors(self, granularity: str) -> TaskVectors:
+        return TaskVectors(
+            self.theta0.state,
+            [member.state for member in self.members],
+            parameter_groups(self.model, granularity),
+            self.device,
+        )
+
+    def train_batches(self, epoch: int) -> Iterator[Batch]:
+        generator = np.random.default_rng([self.seed, epoch])
+        for batch in iterate_batches(
+            self.train,
+            self.batch_size,
+            shuffle=True,
+            generator=generator,
+            max_neighbors=self.max_neighbors,
+        ):
+            yield batch.to(self.device)
+
+    def steps_per_epoch(self) -> int:
+        return -(-len(self.train) // self.batch_size)
+
+    def loss_with(self, parameters: Mapping[str, torch.Tensor], batch: Batch) -> torch.Tensor:
+        """L_total of the model whose parameters are `parameters` (differentiable through them)."""
+        tensors = {f"planner.{name}": t for name, t in parameters.items()}
+        tensors.update({f"planner.{name}": t for name, t in self.buffers.items()})
+        return functional_call(self._loss_module, tensors, (batch, self.stage))
+
+    def val_loss(self, parameters: Mapping[str, torch.Tensor]) -> float:
+        """Mean L_total over the target validation split with these parameters."""
+        self.model.eval()
+        return mean_loss(
+            lambda batch: self.loss_with(parameters, batch),
+            self.val,
+            batch_size=self.batch_size,
+            max_neighbors=self.max_neighbors,
+            device=self.device,
+        )
+
+    def full_state(self, parameters: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """A complete state dict on the CPU, in theta_0's key order and dtypes."""
+        state = {}
+        for name, reference in self.theta0.state.items():
+            tensor = parameters[name] if name in parameters else self.buffers[name]
+            state[name] = tensor.detach().to("cpu", reference.dtype).clone().contiguous()
+        return state

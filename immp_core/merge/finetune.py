@@ -1,0 +1,107 @@
+"""Ordinary fine-tuning of a planner's last stage on a target split, kept at its best on val."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from immp_core.data.batch import iterate_batches
+from immp_core.data.samples import SampleSet
+from immp_core.merge.context import Progress
+from immp_core.merge.validation import mean_loss
+from immp_core.models.base import Planner
+
+# Halve the learning rate after this many epochs without a better validation loss.
+PLATEAU_PATIENCE = 2
+PLATEAU_FACTOR = 0.5
+
+
+def finetune(
+    model: Planner,
+    train: SampleSet,
+    val: SampleSet,
+    *,
+    epochs: int,
+    lr: float,
+    patience: int,
+    batch_size: int = 128,
+    max_neighbors: int | None = None,
+    seed: int = 0,
+    device: torch.device | str = "cpu",
+    progress: Progress | None = None,
+) -> list[dict[str, Any]]:
+    """Train `model`'s last stage in place with Adam; return per-epoch history.
+
+    Epoch 0 is the model as given, so the kept state is never worse on `val` than the
+    start; training stops after `patience` epochs without improvement.
+    """
+    stage = model.stages[-1]
+    model.to(device)
+    trained = set(model.stage_parameters(stage))
+    for name, parameter in model.named_parameters():
+        parameter.requires_grad_(name in trained)
+    optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=lr)
+    scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
+        optimizer, factor=PLATEAU_FACTOR, patience=PLATEAU_PATIENCE
+    )
+
+    def val_loss() -> float:
+        model.eval()
+        return mean_loss(
+            lambda batch: model.loss(batch, stage),
+            val,
+            batch_size=batch_size,
+            max_neighbors=max_neighbors,
+            device=device,
+        )
+
+    best_loss = val_loss()
+    best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    history: list[dict[str, Any]] = [
+        {"phase": "finetune", "epoch": 0, "train_loss": None, "val_loss": best_loss, "lr": lr}
+    ]
+    stale = 0
+    for epoch in range(1, epochs + 1):
+        model.train()
+        total = torch.zeros((), device=device)
+        count = 0
+        # Distinct from the merge phase's batch orders, still fixed by the seed.
+        generator = np.random.default_rng([seed, epoch, 1])
+        for batch in iterate_batches(
+            train, batch_size, shuffle=True, generator=generator, max_neighbors=max_neighbors
+        ):
+            if progress is not None:
+                progress.check()
+            batch = batch.to(device)
+            optimizer.zero_grad(set_to_none=True)
+            loss = model.loss(batch, stage)
+            loss.backward()
+            optimizer.step()
+            total += loss.detach() * len(batch)
+            count += len(batch)
+            if progress is not None:
+                progress.advance(loss.detach())
+        current = val_loss()
+        scheduler.step(current)
+        history.append(
+            {
+                "phase": "finetune",
+                "epoch": epoch,
+                "train_loss": float(total) / max(count, 1),
+                "val_loss": current,
+                "lr": optimizer.param_groups[0]["lr"],
+            }
+        )
+        if current < best_loss:
+            best_loss, stale = current, 0
+            best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        else:
+            stale += 1
+            if stale >= patience:
+                break
+    model.load_state_dict(best_state)
+    for parameter in model.parameters():
+        parameter.requires_grad_(True)
+    return history

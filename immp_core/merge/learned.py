@@ -1,0 +1,149 @@
+"""IMMP: learn one merge weight per checkpoint and group against the target's own loss.
+
+theta_g = theta_0,g + sum_i w[i, g] tau_i,g with w initialised to 1 / |P|, no clamp and
+no global lambda (as the reference code). w trains with Adam on the target train split
+using the planner's L_total (the loss of its last stage), evaluated by
+`torch.func.functional_call` on tensors rebuilt every step with one matrix product per
+group. The learning rate halves on a validation plateau (stepped once per epoch on the
+validation loss, not per batch); training stops early when validation stops improving,
+and the best-on-validation weights are kept (epoch 0, the uniform merge, included).
+Optionally the merged planner is then fine-tuned as an ordinary model.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import torch
+
+from immp_core.merge.context import MergeContext, MethodOutput
+from immp_core.merge.finetune import PLATEAU_FACTOR, PLATEAU_PATIENCE, finetune
+from immp_core.merge.registry import MergeMethod, MethodParameter, register
+from immp_core.merge.task_vectors import GRANULARITIES
+
+
+class LearnedMerge(MergeMethod):
+    name = "immp"
+    summary = "learned merge weights per checkpoint and module group (IMMP), optional fine-tune"
+    reference = "Interaction-Merged Motion Planning, ICCV 2025 (Alg. 1, merging step)"
+    learned = True
+    parameters = (
+        MethodParameter(
+            "granularity",
+            "str",
+            "module",
+            "one weight per checkpoint and: model | module group | parameter tensor",
+            choices=GRANULARITIES,
+        ),
+        MethodParameter("epochs", "int", 20, "merge-weight training epochs", minimum=0),
+        MethodParameter("lr", "float", 1e-3, "Adam learning rate of the weights", minimum=0.0),
+        MethodParameter(
+            "patience",
+            "int",
+            5,
+            "epochs without a better validation loss before stopping",
+            minimum=1,
+        ),
+        MethodParameter(
+            "finetune_epochs", "int", 0, "ordinary fine-tuning epochs after merging", minimum=0
+        ),
+        MethodParameter(
+            "finetune_lr", "float", 1e-3, "Adam learning rate of fine-tuning", minimum=0.0
+        ),
+    )
+
+    def run(self, context: MergeContext, params: dict[str, Any]) -> MethodOutput:
+        vectors = context.task_vectors(params["granularity"])
+        pool_size = context.pool_size
+        weights = torch.full(
+            (pool_size, len(vectors.groups)),
+            1.0 / pool_size,
+            device=context.device,
+            requires_grad=True,
+        )
+        optimizer = torch.optim.Adam([weights], lr=params["lr"])
+        scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
+            optimizer, factor=PLATEAU_FACTOR, patience=PLATEAU_PATIENCE
+        )
+        steps = context.steps_per_epoch()
+        context.progress.plan((params["epochs"] + params["finetune_epochs"]) * steps)
+
+        best_loss = context.val_loss(vectors.merge(weights.detach()))
+        best_weights, best_epoch, stale = weights.detach().clone(), 0, 0
+        history: list[dict[str, Any]] = [
+            {
+                "phase": "merge",
+                "epoch": 0,
+                "train_loss": None,
+                "val_loss": best_loss,
+                "lr": params["lr"],
+            }
+        ]
+        for epoch in range(1, params["epochs"] + 1):
+            context.model.train()
+            total = torch.zeros((), device=context.device)
+            count = 0
+            for batch in context.train_batches(epoch):
+                context.progress.check()
+                optimizer.zero_grad(set_to_none=True)
+                loss = context.loss_with(vectors.merge(weights), batch)
+                loss.backward()
+                optimizer.step()
+                total += loss.detach() * len(batch)
+                count += len(batch)
+                context.progress.advance(loss.detach())
+            current = context.val_loss(vectors.merge(weights.detach()))
+            scheduler.step(current)
+            history.append(
+                {
+                    "phase": "merge",
+                    "epoch": epoch,
+                    "train_loss": float(total) / max(count, 1),
+                    "val_loss": current,
+                    "lr": optimizer.param_groups[0]["lr"],
+                }
+            )
+            if current < best_loss:
+                best_loss, best_weights, best_epoch, stale = (
+                    current,
+                    weights.detach().clone(),
+                    epoch,
+                    0,
+                )
+            else:
+                stale += 1
+                if stale >= params["patience"]:
+                    break
+        # Early stopping skips the rest of the merge epochs; fine-tuning starts after them.
+        context.progress.done = params["epochs"] * steps
+
+        parameters = vectors.merge(best_weights)
+        selected: dict[str, Any] = {"best_epoch": best_epoch, "val_loss": best_loss}
+        if params["finetune_epochs"] > 0:
+            model = copy.deepcopy(context.model)
+            model.load_state_dict(context.full_state(parameters))
+            tuned = finetune(
+                model,
+                context.train,
+                context.val,
+                epochs=params["finetune_epochs"],
+                lr=params["finetune_lr"],
+                patience=params["patience"],
+                batch_size=context.batch_size,
+                max_neighbors=context.max_neighbors,
+                seed=context.seed,
+                device=context.device,
+                progress=context.progress,
+            )
+            history.extend(tuned)
+            parameters = {name: p.detach() for name, p in model.named_parameters()}
+            selected["finetune_val_loss"] = min(entry["val_loss"] for entry in tuned)
+        report = {
+            label: {group: float(best_weights[i, j]) for j, group in enumerate(vectors.groups)}
+            for i, label in enumerate(context.labels)
+        }
+        return MethodOutput(parameters, report, history, selected)
+
+
+register(LearnedMerge())

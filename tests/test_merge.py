@@ -1,0 +1,385 @@
+"""Merge methods on a tiny real GameTheoretic pool and real THÖR slices: numeric properties."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from immp_core.checkpoints import Checkpoint, CheckpointMeta, load_checkpoint
+from immp_core.cli import main
+from immp_core.data.batch import collate, iterate_batches
+from immp_core.data.domains import load_split
+from immp_core.data.samples import SampleSet
+from immp_core.errors import (
+    IncompatibleCheckpointsError,
+    InvalidParameterError,
+    OperationCancelledError,
+    UnknownNameError,
+)
+from immp_core.evaluate import evaluate
+from immp_core.merge import merge_methods, run_merge
+from immp_core.merge.compatibility import member_labels
+from immp_core.merge.context import MergeContext, Progress
+from immp_core.merge.ensemble import ensemble_avg, ensemble_wta
+from immp_core.merge.task_vectors import GRANULARITIES, TaskVectors, parameter_groups
+from immp_core.merge.ties import ties_task_vector
+from immp_core.pool import write_pool
+from immp_core.pretrain import initial_checkpoint
+
+ARCH = "gametheoretic"
+Splits = tuple[SampleSet, SampleSet]
+CONFIG = {"hidden": 8}
+
+
+@pytest.fixture(scope="module")
+def splits() -> Splits:
+    """Seeded random slices of THÖR's train and val splits (the merge's target data)."""
+    generator = np.random.default_rng(0)
+    train, val = load_split("thor", "train"), load_split("thor", "val")
+    return (
+        train.subset(np.sort(generator.choice(len(train), 128, replace=False))),
+        val.subset(np.sort(generator.choice(len(val), 64, replace=False))),
+    )
+
+
+@pytest.fixture(scope="module")
+def theta0():
+    return initial_checkpoint(ARCH, CONFIG, seed=0)
+
+
+def member(
+    theta0: Checkpoint,
+    state: dict,
+    domain: str,
+    selection: str = "best_ade",
+    epoch: int | None = None,
+) -> Checkpoint:
+    meta = CheckpointMeta("planner", domain, selection, epoch, {}, theta0.meta.theta0_sha256)
+    return Checkpoint(theta0.architecture, theta0.config, meta, state)
+
+
+def trained_state(theta0: Checkpoint, samples, steps: int, seed: int) -> dict:
+    """theta_0 after a few Adam steps of the planner stage: a real, useful task vector."""
+    model = theta0.build_model().train()
+    names = set(model.stage_parameters("planner"))
+    optimizer = torch.optim.Adam([p for n, p in model.named_parameters() if n in names], lr=1e-2)
+    generator = np.random.default_rng(seed)
+    for _ in range(steps):
+        batch = collate(samples, generator.choice(len(samples), 32, replace=False))
+        optimizer.zero_grad()
+        model.loss(batch, "planner").backward()
+        optimizer.step()
+    return {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+
+def noisy_state(theta0: Checkpoint, scale: float, seed: int) -> dict:
+    generator = torch.Generator().manual_seed(seed)
+    return {
+        k: v + scale * torch.randn(v.shape, generator=generator) for k, v in theta0.state.items()
+    }
+
+
+@pytest.fixture(scope="module")
+def pool(theta0):
+    # Members trained on the whole THÖR train split generalise to its val split.
+    train = load_split("thor", "train")
+    return [
+        member(theta0, trained_state(theta0, train, steps=12, seed=1), "ethucy-wo-eth"),
+        member(
+            theta0, trained_state(theta0, train, steps=4, seed=2), "ethucy-wo-hotel", "epoch", 5
+        ),
+        member(theta0, noisy_state(theta0, 0.3, seed=3), "crowdnav"),
+    ]
+
+
+def context(theta0, members, splits: Splits) -> MergeContext:
+    train, val = splits
+    return MergeContext(
+        theta0=theta0,
+        members=list(members),
+        labels=member_labels(members),
+        model=theta0.build_model(),
+        train=train,
+        val=val,
+        device=torch.device("cpu"),
+        progress=Progress(None, None),
+        batch_size=32,
+        max_neighbors=None,
+        seed=0,
+    )
+
+
+@pytest.mark.parametrize("granularity", GRANULARITIES)
+def test_one_hot_weights_reproduce_each_member(theta0, pool, granularity):
+    model = theta0.build_model()
+    vectors = TaskVectors(
+        theta0.state, [m.state for m in pool], parameter_groups(model, granularity)
+    )
+    for i, ckpt in enumerate(pool):
+        weights = torch.zeros(len(pool), len(vectors.groups))
+        weights[i] = 1.0
+        merged = vectors.merge(weights)
+        assert set(merged) == {name for name, _ in model.named_parameters()}
+        for name, tensor in merged.items():
+            # theta_0 + (theta_i - theta_0) in float32: equal up to one rounding step.
+            torch.testing.assert_close(tensor, ckpt.state[name], rtol=0, atol=1e-6)
+
+
+def test_module_granularity_uses_the_papers_groups(theta0):
+    groups = parameter_groups(theta0.build_model(), "module")
+    assert set(groups.values()) == {"ego", "surr", "inter", "else"}
+    assert {g for n, g in groups.items() if n.startswith("planner.ego_encoder.")} == {"ego"}
+
+
+def test_average_equals_the_mean_of_members(theta0, pool, splits: Splits):
+    result = run_merge("average", theta0, pool, *splits, {"batch_size": 32})
+    assert result.weights is None
+    for name, tensor in result.state.items():
+        expected = torch.stack([m.state[name] for m in pool]).mean(dim=0)
+        torch.testing.assert_close(tensor, expected, rtol=1e-5, atol=1e-6)
+
+
+def test_ties_keeping_everything_without_conflict_is_task_arithmetic(theta0, splits: Splits):
+    # Members whose task vectors share one sign pattern, with different magnitudes.
+    generator = torch.Generator().manual_seed(7)
+    signs = {
+        k: torch.sign(torch.randn(v.shape, generator=generator)) for k, v in theta0.state.items()
+    }
+    members = [
+        member(
+            theta0,
+            {
+                k: v + signs[k] * (0.01 + 0.02 * torch.rand(v.shape, generator=generator))
+                for k, v in theta0.state.items()
+            },
+            f"src{i}",
+        )
+        for i in range(3)
+    ]
+    scale = 0.6
+    ties = run_merge("ties", theta0, members, *splits, {"k": 1.0, "lambdas": [scale]})
+    # TIES averages the agreeing task vectors, task arithmetic sums them.
+    arithmetic = run_merge(
+        "task_arithmetic", theta0, members, *splits, {"lambdas": [scale / len(members)]}
+    )
+    changed = False
+    for name in theta0.state:
+        torch.testing.assert_close(ties.state[name], arithmetic.state[name], rtol=1e-5, atol=1e-6)
+        changed |= not torch.equal(ties.state[name], theta0.state[name])
+    assert changed
+    trimmed = run_merge("ties", theta0, members, *splits, {"k": 0.2, "lambdas": [scale]})
+    assert not all(torch.allclose(trimmed.state[n], arithmetic.state[n]) for n in theta0.state)
+
+
+def test_ties_on_a_hand_computed_example():
+    tau = torch.tensor(
+        [
+            [2.0, -1.0, 4.0, 0.5],
+            [3.0, 1.5, -1.0, -0.2],
+            [-1.0, 3.0, 2.0, 0.1],
+            [6.0, -5.0, 0.3, 1.0],
+        ]
+    )
+    # k = 0.5 keeps two scalars per row:
+    #   [2, 0, 4, 0], [3, 1.5, 0, 0], [0, 3, 2, 0], [6, -5, 0, 0]
+    # sums [11, -0.5, 6, 0] elect signs [+, -, +, none];
+    # disjoint means: (2 + 3 + 6) / 3, -5 / 1, (4 + 2) / 2, nothing survives -> 0.
+    expected = torch.tensor([11.0 / 3.0, -5.0, 3.0, 0.0])
+    torch.testing.assert_close(ties_task_vector(tau, {"k": 0.5}), expected)
+
+
+@pytest.mark.parametrize("granularity", GRANULARITIES)
+def test_learned_merge_gradients_match_a_naive_loop(theta0, pool, splits: Splits, granularity):
+    ctx = context(theta0, pool, splits)
+    vectors = ctx.task_vectors(granularity)
+    batch = collate(splits[0], np.arange(32))
+    generator = torch.Generator().manual_seed(0)
+    start = 0.2 + 0.6 * torch.rand(len(pool), len(vectors.groups), generator=generator)
+
+    fast_weights = start.clone().requires_grad_(True)
+    fast_loss = ctx.loss_with(vectors.merge(fast_weights), batch)
+    (fast_grad,) = torch.autograd.grad(fast_loss, fast_weights)
+
+    naive_weights = start.clone().requires_grad_(True)
+    groups = parameter_groups(ctx.model, granularity)
+    column = {group: j for j, group in enumerate(vectors.groups)}
+    naive = {}
+    for name in groups:
+        tensor = theta0.state[name].clone()
+        for i, ckpt in enumerate(pool):
+            tensor = tensor + naive_weights[i, column[groups[name]]] * (
+                ckpt.state[name] - theta0.state[name]
+            )
+        naive[name] = tensor
+    naive_loss = ctx.loss_with(naive, batch)
+    (naive_grad,) = torch.autograd.grad(naive_loss, naive_weights)
+
+    torch.testing.assert_close(fast_loss, naive_loss, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(fast_grad, naive_grad, rtol=1e-4, atol=1e-6)
+    assert float(fast_grad.abs().sum()) > 0
+
+
+def test_refuses_other_theta0_architecture_or_config(theta0, pool, splits: Splits):
+    other = initial_checkpoint(ARCH, CONFIG, seed=1)
+    stranger = Checkpoint(
+        ARCH,
+        CONFIG,
+        CheckpointMeta("planner", "zara1", "best_ade", None, {}, other.meta.theta0_sha256),
+        other.state,
+    )
+    with pytest.raises(IncompatibleCheckpointsError, match="theta_0"):
+        run_merge("average", theta0, [pool[0], stranger], *splits)
+    dipp = initial_checkpoint("dipp", None, seed=0)
+    with pytest.raises(IncompatibleCheckpointsError, match="architecture"):
+        run_merge(
+            "immp",
+            theta0,
+            [pool[0], Checkpoint("dipp", dipp.config, pool[0].meta, dipp.state)],
+            *splits,
+        )
+    wide = initial_checkpoint(ARCH, {"hidden": 16}, seed=0)
+    with pytest.raises(IncompatibleCheckpointsError, match="config"):
+        run_merge(
+            "average", theta0, [Checkpoint(ARCH, wide.config, pool[0].meta, wide.state)], *splits
+        )
+
+
+def test_learned_merge_lowers_target_loss_and_prefers_the_useful_member(
+    theta0, pool, splits: Splits
+):
+    result = run_merge("immp", theta0, pool, *splits, {"epochs": 6, "lr": 0.05, "batch_size": 32})
+    start = result.history[0]["val_loss"]
+    best = result.lineage["selected"]["val_loss"]
+    assert best < 0.95 * start
+    weights = result.weights
+    assert weights is not None and set(weights) == {
+        "ethucy-wo-eth/best_ade",
+        "ethucy-wo-hotel/epoch@5",
+        "crowdnav/best_ade",
+    }
+    assert set(weights["crowdnav/best_ade"]) == {"ego", "surr", "inter", "else"}
+    useful = np.mean(list(weights["ethucy-wo-eth/best_ade"].values()))
+    noise = np.mean(list(weights["crowdnav/best_ade"].values()))
+    assert useful > 1 / 3 > noise
+    # The returned state is the merge the lineage describes: its val loss is `best`.
+    model = theta0.build_model()
+    model.load_state_dict(result.state)
+    with torch.no_grad():
+        losses = [float(model.loss(b, "planner")) * len(b) for b in iterate_batches(splits[1], 32)]
+    assert math.isclose(sum(losses) / len(splits[1]), best, rel_tol=1e-4)
+
+
+def test_finetune_follows_the_merge_and_never_worsens_val(theta0, pool, splits: Splits):
+    result = run_merge(
+        "immp",
+        theta0,
+        pool,
+        *splits,
+        {"epochs": 1, "finetune_epochs": 2, "lr": 0.05, "batch_size": 32},
+    )
+    phases = [entry["phase"] for entry in result.history]
+    assert phases.count("finetune") >= 2 and phases.index("finetune") > phases.index("merge")
+    selected = result.lineage["selected"]
+    assert selected["finetune_val_loss"] <= selected["val_loss"]
+
+
+def test_progress_is_reported_and_cancel_stops_between_steps(theta0, pool, splits: Splits):
+    seen: list[float] = []
+    run_merge(
+        "task_arithmetic",
+        theta0,
+        pool,
+        *splits,
+        {"grid_size": 3},
+        progress=lambda fraction, loss: seen.append(fraction),
+    )
+    assert seen == sorted(seen) and seen[-1] == 1.0 and len(seen) >= 3
+    polls: list[int] = []
+
+    def stop() -> bool:
+        polls.append(1)
+        return len(polls) > 2
+
+    steps: list[float] = []
+    with pytest.raises(OperationCancelledError):
+        run_merge(
+            "immp",
+            theta0,
+            pool,
+            *splits,
+            {"epochs": 5, "batch_size": 16},
+            progress=lambda fraction, loss: steps.append(fraction),
+            should_stop=stop,
+        )
+    assert len(steps) == 2
+
+
+def test_task_arithmetic_grid_runs_from_one_to_one_over_pool(theta0, pool, splits: Splits):
+    result = run_merge("task_arithmetic", theta0, pool, *splits, {"grid_size": 4})
+    scales = [entry["lambda"] for entry in result.history]
+    assert scales[0] == 1.0 and math.isclose(scales[-1], 1 / len(pool))
+    chosen = result.lineage["selected"]
+    assert chosen["lambda"] in scales
+    assert chosen["val_loss"] == min(entry["val_loss"] for entry in result.history)
+
+
+def test_registry_declares_methods_and_checks_parameters(theta0, pool, splits: Splits):
+    assert {"average", "task_arithmetic", "ties", "immp"} <= set(merge_methods())
+    with pytest.raises(UnknownNameError, match="unknown merge method"):
+        run_merge("soup", theta0, pool, *splits)
+    with pytest.raises(UnknownNameError, match="granularity"):
+        run_merge("average", theta0, pool, *splits, {"granularity": "module"})
+    with pytest.raises(InvalidParameterError, match="granularity"):
+        run_merge("immp", theta0, pool, *splits, {"granularity": "layer"})
+    with pytest.raises(InvalidParameterError, match="'k'"):
+        run_merge("ties", theta0, pool, *splits, {"k": 1.5})
+
+
+def test_ensembles_average_plans_or_pick_the_best_validation_member(pool, splits: Splits):
+    _, val = splits
+    batch = collate(val, np.arange(16))
+    avg = ensemble_avg(pool)
+    assert avg.inference_cost == len(pool)
+    with torch.no_grad():
+        expected = torch.stack([m.build_model()(batch) for m in pool]).mean(0)
+        torch.testing.assert_close(avg.model(batch), expected)
+    wta = ensemble_wta(pool, val)
+    ades = [evaluate(m.build_model(), val)["ade"] for m in pool]
+    assert wta.inference_cost == 1
+    assert wta.lineage["selected"] == member_labels(pool)[int(np.argmin(ades))]
+
+
+def test_cli_writes_a_merged_model_with_lineage(theta0, pool, tmp_path: Path):
+    write_pool(tmp_path / "pool", theta0, pool)
+    out = tmp_path / "merged.safetensors"
+    code = main(
+        [
+            "merge",
+            "--pool",
+            str(tmp_path / "pool"),
+            "--target",
+            "thor",
+            "--method",
+            "immp",
+            "--epochs",
+            "1",
+            "--batch-size",
+            "256",
+            "--max-neighbors",
+            "8",
+            "--no-progress",
+            "--out",
+            str(out),
+        ]
+    )
+    assert code == 0
+    merged = load_checkpoint(out)
+    assert merged.meta.selection == "merged" and merged.meta.domain == "thor"
+    lineage = merged.meta.lineage
+    assert lineage is not None and lineage["method"] == "immp"
+    assert set(lineage["weights"]) == set(member_labels(pool))
+    assert {"ade", "fde", "cr", "mr"} <= set(merged.meta.metrics)

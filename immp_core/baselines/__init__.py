@@ -1,0 +1,1 @@
+"""Reference planners without learned parameters, evaluated with the same metrics as models."""

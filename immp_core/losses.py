@@ -1,0 +1,58 @@
+"""Training objectives shared by the backbones: masked MSE and the CHOMP collision cost."""
+
+from __future__ import annotations
+
+import torch
+
+# Distances are floored here before the square root: the gradient of a norm at zero is
+# undefined, and a plan sitting on a zero-filled absent point would otherwise turn the
+# whole gradient into NaN even though the mask removes that term's value.
+_MIN_SQUARED_DISTANCE = 1e-12
+
+
+def masked_mse(prediction: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean squared error over the coordinates of the points where `mask` is True.
+
+    `prediction` and `target` are (..., 2) points, `mask` (...) booleans. Like
+    `torch.nn.functional.mse_loss`, the mean runs over coordinates (x and y each count
+    once). Nothing valid gives 0, not NaN.
+    """
+    weight = mask.to(prediction.dtype).unsqueeze(-1)
+    squared = (prediction - target).square() * weight
+    count = weight.sum() * prediction.shape[-1]
+    return squared.sum() / count.clamp_min(1.0)
+
+
+def chomp_collision_cost(
+    plan: torch.Tensor,
+    neighbor_future: torch.Tensor,
+    neighbor_future_mask: torch.Tensor,
+    threshold: float = 0.6,
+    eps: float = 0.2,
+) -> torch.Tensor:
+    """CHOMP obstacle cost of each plan against the neighbours' future positions.
+
+    With d the plan-to-neighbour distance at one step and D = d - threshold:
+    cost = -D + eps/2 for D < 0; (D - eps)^2 / (2 eps) for 0 <= D < eps; 0 beyond.
+    With the defaults (0.6 m, 0.2 m) that is 0.7 - d below 0.6 m, (d - 0.8)^2 / 0.4
+    between 0.6 and 0.8 m, and 0 from 0.8 m on: the pieces meet at 0.6 m (value 0.1,
+    slope -1) and at 0.8 m (value 0, slope 0), so the cost and its gradient are
+    continuous. It is summed over the steps where the neighbour exists, maxed over
+    neighbours (the worst one; a sample without neighbours costs 0), and averaged
+    over the batch.
+
+    plan (B, T, 2), neighbor_future (B, K, T, 2), neighbor_future_mask (B, K, T).
+    """
+    if neighbor_future.shape[1] == 0:
+        return plan.new_zeros(())
+    squared = (plan.unsqueeze(1) - neighbor_future).square().sum(-1)
+    distance = squared.clamp_min(_MIN_SQUARED_DISTANCE).sqrt()
+    depth = distance - threshold
+    cost = torch.where(
+        depth < 0,
+        eps / 2 - depth,
+        torch.where(depth < eps, (depth - eps).square() / (2 * eps), torch.zeros_like(depth)),
+    )
+    per_neighbor = (cost * neighbor_future_mask.to(cost.dtype)).sum(-1)
+    # Costs are >= 0, so padded neighbours (cost 0) never win the max over real ones.
+    return per_neighbor.amax(dim=1).mean()

@@ -1,0 +1,128 @@
+"""DIPP-style backbone (Huang et al. 2023, "Differentiable Integrated Motion Prediction and
+Planning"), written from the paper's description for ego-centric pedestrian scenes.
+
+Kept from DIPP: an LSTM history encoder for the ego and one shared by the other agents,
+a Transformer encoder over the [ego, agents] tokens for agent-agent interaction, and a
+joint decoder that predicts every neighbour's future and an ego plan from the same
+interaction features, trained together (plan imitation + prediction).
+Left out, for robot scenes without maps: the map encoder and agent-map attention, the
+multi-modal prediction with mode scores (one mode here), and the differentiable
+nonlinear optimiser that refines the initial plan under a learned cost; the decoded
+plan is the output. The collision awareness the optimiser's safety cost provided comes
+from the 0.1 x CHOMP term of the loss instead, as for the other backbones.
+
+Loss = MSE(plan, ego future) + 0.1 x CHOMP(plan, neighbours' futures)
+       + 1.0 x masked MSE(predictions, neighbours' futures); the prediction weight 1.0
+gives both decoders the same scale of error signal (both are MSEs in m^2).
+Both decoders predict corrections to constant velocity (positions = constant-velocity
+extrapolation + cumulative displacements) and start at zero, like the GameTheoretic
+heads: theta_0 plans exactly like the constant-velocity baseline.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from immp_core import PRED_STEPS
+from immp_core.data.batch import Batch
+from immp_core.errors import UnknownNameError
+from immp_core.losses import chomp_collision_cost, masked_mse
+from immp_core.models.base import ModuleGroup, Planner
+from immp_core.models.layers import MaskedHistoryEncoder, constant_velocity, zero_linear
+from immp_core.models.registry import register
+
+
+@dataclass
+class DippConfig:
+    hidden: int = 64
+    heads: int = 4
+    layers: int = 2
+    feedforward: int = 128
+    collision_weight: float = 0.1
+    prediction_weight: float = 1.0
+
+
+def _decoder(hidden: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Linear(hidden, 2 * hidden), nn.ReLU(), zero_linear(2 * hidden, 2 * PRED_STEPS)
+    )
+
+
+# Parameter-name prefix -> module group (IMMP suppl. B: robot, human, interaction, else).
+_GROUPS: dict[str, ModuleGroup] = {
+    "ego_encoder.": ModuleGroup.EGO,
+    "agent_encoder.": ModuleGroup.SURR,
+    "interaction.": ModuleGroup.INTER,
+    "plan_decoder.": ModuleGroup.ELSE,
+    "prediction_decoder.": ModuleGroup.ELSE,
+}
+
+
+@register
+class Dipp(Planner):
+    architecture = "dipp"
+    config_class = DippConfig
+    stages = ("planner",)
+
+    def __init__(self, config: DippConfig) -> None:
+        super().__init__(config)
+        self.ego_encoder = MaskedHistoryEncoder(config.hidden)
+        self.agent_encoder = MaskedHistoryEncoder(config.hidden)
+        layer = nn.TransformerEncoderLayer(
+            config.hidden, config.heads, config.feedforward, dropout=0.0, batch_first=True,
+            norm_first=True,
+        )
+        # Nested tensors are a fast path for inference only; leaving them off keeps
+        # training and evaluation on the same code path.
+        self.interaction = nn.TransformerEncoder(
+            layer, config.layers, enable_nested_tensor=False
+        )
+        self.plan_decoder = _decoder(config.hidden)
+        self.prediction_decoder = _decoder(config.hidden)
+
+    def plan_and_predict(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """The ego plan (B, 12, 2) and the neighbours' predicted futures (B, K, 12, 2)."""
+        ego = self.ego_encoder(batch.ego_past, batch.ego_past_mask)
+        agents = self.agent_encoder(batch.neighbor_past, batch.neighbor_past_mask)
+        tokens = torch.cat([ego.unsqueeze(1), agents], dim=1)
+        # True marks a token to ignore; the ego token is always attended, so no
+        # query ever faces an empty key set, even with zero real neighbours.
+        padding = torch.cat(
+            [torch.zeros_like(batch.neighbor_mask[:, :1]), ~batch.neighbor_mask], dim=1
+        )
+        encoded = self.interaction(tokens, src_key_padding_mask=padding)
+        plan_steps = self.plan_decoder(encoded[:, 0]).unflatten(-1, (PRED_STEPS, 2))
+        agent_steps = self.prediction_decoder(encoded[:, 1:]).unflatten(-1, (PRED_STEPS, 2))
+        plan = constant_velocity(batch.ego_past, batch.ego_past_mask, PRED_STEPS)
+        predictions = constant_velocity(batch.neighbor_past, batch.neighbor_past_mask, PRED_STEPS)
+        return plan + plan_steps.cumsum(dim=-2), predictions + agent_steps.cumsum(dim=-2)
+
+    def forward(self, batch: Batch) -> torch.Tensor:
+        return self.plan_and_predict(batch)[0]
+
+    def loss(self, batch: Batch, stage: str) -> torch.Tensor:
+        if stage != "planner":
+            raise UnknownNameError(f"unknown stage '{stage}' (known: planner)")
+        plan, predictions = self.plan_and_predict(batch)
+        imitation = nn.functional.mse_loss(plan, batch.ego_future)
+        collision = chomp_collision_cost(plan, batch.neighbor_future, batch.neighbor_future_mask)
+        prediction = masked_mse(predictions, batch.neighbor_future, batch.neighbor_future_mask)
+        return (
+            imitation
+            + self.config.collision_weight * collision
+            + self.config.prediction_weight * prediction
+        )
+
+    def stage_parameters(self, stage: str) -> list[str]:
+        if stage != "planner":
+            raise UnknownNameError(f"unknown stage '{stage}' (known: planner)")
+        return [name for name, _ in self.named_parameters()]
+
+    def module_group(self, parameter_name: str) -> ModuleGroup:
+        for prefix, group in _GROUPS.items():
+            if parameter_name.startswith(prefix):
+                return group
+        raise UnknownNameError(f"no module group for parameter '{parameter_name}'")

@@ -8,6 +8,7 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 
 from service import lifecycle
+from service.body_limit import BodyLimitMiddleware
 from service.metrics import MetricsMiddleware, RequestMetrics
 from service.problems import install_problem_handlers
 from service.routes import admin, checkpoints, datasets, health
@@ -35,12 +36,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         summary="Checkpoint registry, target uploads and learned merging of motion planners",
         version="0.1.0",
         lifespan=lifespan,
-        max_body_size=settings.max_upload_bytes + FORM_OVERHEAD_BYTES,
     )
     app.state.settings = settings
     app.state.metadata_store = metadata_store
     app.state.blob_store = blob_store
     app.state.request_metrics = RequestMetrics()
+    # Added last is outermost: metrics also count the 413s of the body limit.
+    app.add_middleware(
+        BodyLimitMiddleware, max_body_bytes=settings.max_upload_bytes + FORM_OVERHEAD_BYTES
+    )
     app.add_middleware(MetricsMiddleware, metrics=app.state.request_metrics)
     install_problem_handlers(app)
     for module in (health, checkpoints, datasets, admin):

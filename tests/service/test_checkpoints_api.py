@@ -27,9 +27,7 @@ def test_register_theta0_and_member_then_download_the_same_bytes(
     assert (body["domain"], body["selection"], body["epoch"]) == ("eth", "best_fde", 7)
     assert body["metrics"] == member.meta.metrics
     assert (
-        body["theta0_sha256"]
-        == theta0["theta0_sha256"]
-        == state_sha256(member.meta and tiny_models.theta0.state)
+        body["theta0_sha256"] == theta0["theta0_sha256"] == state_sha256(tiny_models.theta0.state)
     )
 
     assert http.get(f"/checkpoints/{body['id']}", headers=auth).json() == body

@@ -4,6 +4,7 @@ real checkpoints and target tables cut from the shipped ETH-UCY files.
 - `service_env` / `module_service_env`: a migrated data dir with a real SQLite file, the
   app, a real uvicorn server in a thread on a free port, an httpx client, an admin and a
   user token, and `snapshot()` of every row and blob file (for "nothing changed" checks).
+- `migrated`: settings of a fresh migrated data dir, nothing running.
 - `spawn_server(data_dir)`: `immp serve` in a subprocess (kill it to test restarts).
 - `tiny_models`: a seeded theta_0 of a tiny real backbone and members derived from it.
 - `upload_parts(ckpt, ...)`: the multipart `files`/`data` of a `POST /checkpoints`.
@@ -139,6 +140,12 @@ def service_running(data_dir: Path) -> Iterator[ServiceEnv]:
     user_token, _ = create_token(store, "test-user", Role.USER)
     with running_server(app) as url, httpx.Client(base_url=url, timeout=60) as http:
         yield ServiceEnv(settings, app, url, http, admin_token, user_token)
+
+
+@pytest.fixture
+def migrated(tmp_path: Path) -> Settings:
+    """Settings of a fresh data dir whose SQLite file is at the head revision (no server)."""
+    return migrated_settings(tmp_path / "immp")
 
 
 @pytest.fixture

@@ -153,6 +153,8 @@ def test_bad_arguments_name_the_field(tmp_path: Path) -> None:
         (["--arch", "nope", "--domain", "thor"], "architecture 'nope'"),
         (["--arch", "dipp", "--domain", "atlantis"], "domain 'atlantis'"),
         (["--arch", "dipp", "--domain", "thor", "--stage-epochs", "planner"], "--stage-epochs"),
+        (["--arch", "dipp", "--domain", "thor", "--epochs", "0"], "epochs must be"),
+        (["--arch", "dipp", "--all-sources-for", "atlantis"], "'atlantis'"),
     ],
 )
 def test_cli_errors_are_one_line(

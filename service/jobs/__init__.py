@@ -1,1 +1,0 @@
-"""Merge jobs: requests checked before queuing, an executor interface, spawned workers."""

@@ -228,23 +228,19 @@ def _read_source(source: str | Path | bytes) -> bytes:
 
 def _parse_layout(data: bytes) -> tuple[dict[str, str], dict[str, tuple[str, tuple[int, ...]]]]:
     """The metadata and tensor table of safetensors bytes, checked by hand, nothing executed."""
-    if data[:4] == b"PK\x03\x04" or data[:1] == b"\x80":
-        raise CheckpointError(
-            "this is a pickle / torch.save file; only safetensors checkpoints are accepted "
-            "(pickles can run code when loaded)"
-        )
     if len(data) < 8:
         raise CheckpointError(f"file is {len(data)} bytes, too short for a safetensors header")
     header_len = int.from_bytes(data[:8], "little")
     if header_len > MAX_HEADER_BYTES or header_len > len(data) - 8:
-        raise CheckpointError(
+        raise _not_safetensors(
+            data,
             f"header length prefix says {header_len} bytes but the file has {len(data) - 8} "
-            "after it: truncated or not a safetensors file"
+            "after it: truncated or not a safetensors file",
         )
     try:
         header = json.loads(data[8 : 8 + header_len].decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise CheckpointError(f"safetensors header is not valid JSON: {exc}") from exc
+        raise _not_safetensors(data, f"safetensors header is not valid JSON: {exc}") from exc
     if not isinstance(header, dict):
         raise CheckpointError("safetensors header is not a JSON object")
     metadata = header.pop("__metadata__", None)
@@ -276,6 +272,17 @@ def _parse_layout(data: bytes) -> tuple[dict[str, str], dict[str, tuple[str, tup
             "truncated or corrupt file"
         )
     return metadata, tensors
+
+
+def _not_safetensors(data: bytes, reason: str) -> CheckpointError:
+    """The error for bytes with no safetensors header, naming pickles as what they are."""
+    # Only once the header failed: a valid header length can start with these bytes too.
+    if data[:4] == b"PK\x03\x04" or data[:1] == b"\x80":
+        return CheckpointError(
+            "this is a pickle / torch.save file; only safetensors checkpoints are accepted "
+            "(pickles can run code when loaded)"
+        )
+    return CheckpointError(reason)
 
 
 def _tensor_entry(name: str, entry: Any) -> tuple[str, tuple[int, ...], tuple[int, int]]:

@@ -164,6 +164,17 @@ def test_pickles_are_never_unpickled(tmp_path: Path, theta0: Checkpoint) -> None
     assert not marker.exists()
 
 
+def test_header_length_starting_like_a_pickle_still_loads(theta0: Checkpoint) -> None:
+    # A header of 128 + 256k bytes makes the file's first byte 0x80, a pickle's opcode.
+    for length in range(1, 300):
+        ckpt = trained_like(theta0, "d" * length, "best_ade", 1)
+        data = checkpoint_to_bytes(ckpt)
+        if data[:1] == b"\x80":
+            assert load_checkpoint(data).meta.domain == "d" * length
+            return
+    pytest.fail("no domain length gave a header starting with 0x80")
+
+
 def test_safetensors_without_immp_header_is_refused(theta0: Checkpoint) -> None:
     with pytest.raises(CheckpointError, match="__metadata__"):
         load_checkpoint(safetensors_save(theta0.state))

@@ -16,6 +16,12 @@ from service.settings import Settings
 from service.stores.blobs import blob_store_for_url
 from service.stores.metadata import metadata_store_for_url
 
+DESCRIPTION = """
+Every API route needs `Authorization: Bearer TOKEN` (`immp token create [--admin]`);
+`/admin/*` needs an admin token. `/livez`, `/readyz`, `/metrics` and these docs are open.
+Errors are `application/problem+json` (RFC 9457) with a stable `code`; lists are
+keyset-paginated (`limit`, `cursor` -> `next_cursor`).
+"""
 # Multipart framing and the small form fields ride on top of the file itself.
 FORM_OVERHEAD_BYTES = 1024 * 1024
 
@@ -34,6 +40,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app = FastAPI(
         title="IMMP Zoo",
         summary="Checkpoint registry, target uploads and learned merging of motion planners",
+        description=DESCRIPTION,
         version="0.1.0",
         lifespan=lifespan,
     )

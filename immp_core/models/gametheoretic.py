@@ -33,6 +33,7 @@ from immp_core.models.layers import (
     MaskedHistoryEncoder,
     constant_velocity,
     final_hidden,
+    last_present,
     last_velocity,
     zero_linear,
 )
@@ -93,7 +94,7 @@ class PlanningNetwork(nn.Module):
             torch.cat([self.ego_encoder(batch.ego_past, batch.ego_past_mask), state], dim=-1)
         )
         history = self.surr_history_encoder(batch.neighbor_past, batch.neighbor_past_mask)
-        _, last_point = last_velocity(batch.neighbor_past, batch.neighbor_past_mask)[:2]
+        _, last_point = last_present(batch.neighbor_past, batch.neighbor_past_mask)
         path = torch.cat([last_point.unsqueeze(-2), forecast], dim=-2)
         forecast_features = torch.cat([forecast, torch.diff(path, dim=-2)], dim=-1)
         future = final_hidden(self.surr_forecast_encoder, forecast_features, batch.neighbor_mask)

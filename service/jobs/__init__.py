@@ -1,0 +1,1 @@
+"""Merge jobs: requests checked before queuing, an executor interface, spawned workers."""

@@ -1,0 +1,36 @@
+"""The executor interface: how queued merge jobs get a worker.
+
+The database is the queue and the record: a job's request, status, progress, log and
+result live in its `merge_jobs` row, and a worker needs nothing but the job id and the
+store URLs. An executor only decides where and when workers run.
+
+A Ray executor would slot in as another subclass: `submit` (or its dispatcher) would call
+a `@ray.remote` function wrapping `service.jobs.worker.run_job(job_id, database_url,
+blob_url)` on a cluster whose nodes reach the same PostgreSQL database and blob store,
+`cancel` would rely on the same status flag (and `ray.cancel` as the hard stop), and
+`start` would run the same `recover_interrupted` sweep. Nothing else changes.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+
+class JobExecutor(ABC):
+    """Runs queued merge jobs; one executor per server process."""
+
+    @abstractmethod
+    def start(self) -> None:
+        """Recover jobs a previous server left running, then begin picking up queued jobs."""
+
+    @abstractmethod
+    def submit(self, job_id: str) -> None:
+        """A job was queued: pick it up as soon as there is capacity."""
+
+    @abstractmethod
+    def cancel(self, job_id: str) -> None:
+        """The job was marked cancelled: make sure its worker stops."""
+
+    @abstractmethod
+    def shutdown(self) -> None:
+        """Stop taking jobs and stop running workers; their jobs are queued again."""

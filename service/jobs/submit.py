@@ -1,0 +1,142 @@
+"""Checking a merge request against the registry, queuing it, and cancelling jobs."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from immp_core.merge import merge_method
+from service.errors import ConflictError, InvalidInputError
+from service.jobs.executor import JobExecutor
+from service.jobs.reporter import now
+from service.jobs.schemas import MAX_POOL_SIZE, MergeJobIn, PoolFilter
+from service.stores.metadata import MAX_PAGE_SIZE, CheckpointQuery, MetadataStore
+from service.stores.records import CheckpointRecord, JobStatus, MergeJobRecord
+
+# A filter never picks these: theta_0 is not a member, and merged models are results.
+NEVER_FILTERED = ("init", "merged")
+FINISHED = (JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.CANCELLED)
+
+
+def _filtered(store: MetadataStore, architecture: str, pool: PoolFilter) -> list[CheckpointRecord]:
+    found: list[CheckpointRecord] = []
+    # None: one query without that filter.
+    domains: list[str | None] = [*pool.domains] if pool.domains else [None]
+    selections: list[str | None] = [*pool.selections] if pool.selections else [None]
+    for domain in domains:
+        for selection in selections:
+            cursor = None
+            while True:
+                page = store.list_checkpoints(
+                    CheckpointQuery(
+                        architecture=architecture,
+                        domain=domain,
+                        selection=selection,
+                        limit=MAX_PAGE_SIZE,
+                        cursor=cursor,
+                    )
+                )
+                found += [c for c in page.items if c.selection not in NEVER_FILTERED]
+                if page.next_cursor is None:
+                    break
+                cursor = page.next_cursor
+    return found
+
+
+def _members(store: MetadataStore, request: MergeJobIn) -> list[CheckpointRecord]:
+    if request.checkpoint_ids is not None:
+        if len(set(request.checkpoint_ids)) != len(request.checkpoint_ids):
+            raise InvalidInputError("checkpoint_ids lists a checkpoint twice", code="duplicate_ids")
+        members = [store.get_checkpoint(checkpoint_id) for checkpoint_id in request.checkpoint_ids]
+    else:
+        assert request.pool_filter is not None  # the schema demands one of the two
+        members = _filtered(store, request.architecture, request.pool_filter)
+        if not members:
+            raise InvalidInputError(
+                f"no '{request.architecture}' checkpoint matches the pool filter "
+                f"{request.pool_filter.model_dump(exclude_none=True)}",
+                code="empty_pool",
+            )
+        if len(members) > MAX_POOL_SIZE:
+            raise InvalidInputError(
+                f"the pool filter matches {len(members)} checkpoints, at most "
+                f"{MAX_POOL_SIZE} merge at once; narrow it",
+                code="pool_too_large",
+            )
+    for member in members:
+        if member.architecture != request.architecture:
+            raise InvalidInputError(
+                f"checkpoint '{member.id}' is a '{member.architecture}' checkpoint, the job "
+                f"merges '{request.architecture}'",
+                code="incompatible_checkpoints",
+            )
+        if member.selection == "init":
+            raise InvalidInputError(
+                f"checkpoint '{member.id}' is theta_0 itself (selection init), not a member",
+                code="incompatible_checkpoints",
+            )
+    initial_weights = {member.theta0_sha256 for member in members}
+    if len(initial_weights) > 1:
+        raise InvalidInputError(
+            f"the checkpoints start from {len(initial_weights)} different theta_0 "
+            f"({', '.join(sorted(s[:12] for s in initial_weights))}); task vectors of "
+            "different initialisations do not add up",
+            code="incompatible_checkpoints",
+        )
+    return members
+
+
+def _params(request: MergeJobIn) -> dict[str, Any]:
+    """The method's resolved parameters; a given field the method does not take is refused."""
+    method = merge_method(request.method)
+    declared = {p.name for p in method.declared()}
+    params: dict[str, Any] = {"seed": request.seed}
+    for name in ("granularity", "epochs", "finetune_epochs"):
+        value = getattr(request, name)
+        explicit = name in request.model_fields_set
+        if name in declared and value is not None:
+            params[name] = value
+        elif explicit and value is not None and name not in declared:
+            raise InvalidInputError(
+                f"merge method '{request.method}' takes no '{name}'",
+                code="invalid_parameter",
+            )
+    return method.resolve(params)
+
+
+def submit_job(store: MetadataStore, executor: JobExecutor, request: MergeJobIn) -> MergeJobRecord:
+    """Check everything a worker will need, then queue the job with its pool fixed by id."""
+    params = _params(request)
+    dataset = store.get_dataset(request.target_dataset_id)
+    members = _members(store, request)
+    theta0_sha256 = members[0].theta0_sha256
+    inits = store.list_checkpoints(
+        CheckpointQuery(selection="init", theta0_sha256=theta0_sha256, limit=1)
+    ).items
+    if not inits:
+        raise InvalidInputError(
+            f"theta_0 {theta0_sha256[:12]}... of these checkpoints is not registered",
+            code="unknown_theta0",
+        )
+    job = store.add_job(
+        {
+            **request.model_dump(mode="json"),
+            "target_dataset_id": dataset.id,
+            "checkpoint_ids": [member.id for member in members],
+            "theta0_checkpoint_id": inits[0].id,
+            "params": params,
+        }
+    )
+    executor.submit(job.id)
+    return job
+
+
+def cancel_job(store: MetadataStore, executor: JobExecutor, job_id: str) -> MergeJobRecord:
+    """Mark the job cancelled; a running worker sees it before its next step and stops."""
+    job = store.get_job(job_id)
+    if job.status in FINISHED:
+        raise ConflictError(f"job '{job_id}' already ended ({job.status.value})", code="conflict")
+    job = store.update_job(
+        job_id, status=JobStatus.CANCELLED, error="cancelled on request", finished_at=now()
+    )
+    executor.cancel(job_id)
+    return job

@@ -1,0 +1,232 @@
+"""The worker: given a job id, open its own stores, merge, evaluate, register the model.
+
+Runs in a spawned process (never a forked one: the server's threads, sockets and any
+CUDA context must not be copied). It shares nothing with the server but the database
+and the blob store, and it writes every outcome, including its own failure, to the row.
+"""
+
+from __future__ import annotations
+
+import math
+import traceback
+from dataclasses import dataclass
+from typing import Any
+
+from immp_core.checkpoints import Checkpoint, CheckpointMeta, checkpoint_to_bytes, load_checkpoint
+from immp_core.data.domains import split_tracks
+from immp_core.data.readers.table import read_table
+from immp_core.data.samples import SampleSet
+from immp_core.device import resolve_device
+from immp_core.errors import ImmpError, OperationCancelledError
+from immp_core.evaluate import evaluate
+from immp_core.merge import MergeResult, run_merge
+from service.jobs.reporter import JobReporter, now
+from service.stores.blobs import BlobStore, blob_store_for_url, sha256_hex
+from service.stores.metadata import MetadataStore, metadata_store_for_url
+from service.stores.records import (
+    DatasetRecord,
+    JobStatus,
+    ModelRecord,
+    NewCheckpoint,
+    NewModel,
+)
+
+# Share of the progress bar the merge itself takes; evaluation on the test split follows.
+MERGE_SHARE = 0.9
+BEST_SINGLE_RULE = "the pool member with the lowest target-test ADE"
+
+
+@dataclass
+class JobInputs:
+    dataset: DatasetRecord
+    theta0_id: str
+    theta0: Checkpoint
+    member_ids: list[str]
+    members: list[Checkpoint]
+    splits: dict[str, SampleSet]
+
+
+def main(job_id: str, database_url: str, blob_url: str, parent_pid: int) -> None:
+    """Entry point of a spawned worker process."""
+    run_job(metadata_store_for_url(database_url), blob_store_for_url(blob_url), job_id, parent_pid)
+
+
+def run_job(store: MetadataStore, blobs: BlobStore, job_id: str, parent_pid: int) -> None:
+    """Run one job to an end state; the row says succeeded, failed (why) or cancelled."""
+    job = store.get_job(job_id)
+    with JobReporter(store, job_id, parent_pid) as reporter:
+        try:
+            reporter.log(f"attempt {job.attempts}: loading the pool and the target dataset")
+            inputs = load_inputs(store, blobs, job.request)
+            counts = {split: len(samples) for split, samples in inputs.splits.items()}
+            reporter.log(
+                f"merging {len(inputs.members)} checkpoints with '{job.request['method']}' "
+                f"on {counts['train']} train / {counts['val']} val samples"
+            )
+            result = run_merge(
+                job.request["method"],
+                inputs.theta0,
+                inputs.members,
+                inputs.splits["train"],
+                inputs.splits["val"],
+                job.request["params"],
+                progress=lambda fraction, loss: reporter.progress(MERGE_SHARE * fraction, loss),
+                should_stop=reporter.should_stop,
+                device=resolve_device(None),
+            )
+            reporter.log(f"merged; evaluating on {counts['test']} target test samples")
+            metrics = compare_on_test(inputs, result)
+            if store.get_job(job_id).status is JobStatus.CANCELLED:
+                raise OperationCancelledError("cancelled after merging, before registering")
+            model = register_model(store, blobs, job_id, inputs, result, metrics)
+            merged, best = metrics["target_test"]["merged"], metrics["target_test"]["best_single"]
+            reporter.progress(1.0, reporter.loss)
+            reporter.log(
+                f"registered model {model.id}: target-test ADE {merged['ade']:.3f} vs best "
+                f"single checkpoint {best['metrics']['ade']:.3f}"
+            )
+            store.update_job(
+                job_id,
+                status=JobStatus.SUCCEEDED,
+                model_id=model.id,
+                metrics=metrics,
+                finished_at=now(),
+            )
+        except OperationCancelledError:
+            reporter.log("stopped: cancelled on request")
+            store.update_job(job_id, finished_at=now())
+        except ImmpError as exc:
+            reporter.log(f"failed: {exc.code}: {exc.message}")
+            store.update_job(
+                job_id,
+                status=JobStatus.FAILED,
+                error=f"{exc.code}: {exc.message}",
+                finished_at=now(),
+            )
+        except Exception as exc:  # the row must say why, whatever broke
+            for line in traceback.format_exc().splitlines()[-12:]:
+                reporter.lines.append(line)
+            reporter.log(f"failed: internal error {type(exc).__name__}")
+            store.update_job(
+                job_id,
+                status=JobStatus.FAILED,
+                error=f"internal_error: {type(exc).__name__}: {exc}",
+                finished_at=now(),
+            )
+
+
+def load_inputs(store: MetadataStore, blobs: BlobStore, request: dict[str, Any]) -> JobInputs:
+    dataset = store.get_dataset(request["target_dataset_id"])
+    recording = read_table(blobs.get(dataset.sha256), dataset.fps, dataset.name)
+    theta0_id = request["theta0_checkpoint_id"]
+    member_ids = list(request["checkpoint_ids"])
+    members = [_load(store, blobs, checkpoint_id) for checkpoint_id in member_ids]
+    theta0 = _load(store, blobs, theta0_id)
+    return JobInputs(dataset, theta0_id, theta0, member_ids, members, split_tracks([recording]))
+
+
+def _load(store: MetadataStore, blobs: BlobStore, checkpoint_id: str) -> Checkpoint:
+    return load_checkpoint(blobs.get(store.get_checkpoint(checkpoint_id).blob_key))
+
+
+def _finite(metrics: dict[str, float]) -> dict[str, float]:
+    # JSON (and the checkpoint header) hold finite numbers only.
+    return {key: float(value) for key, value in metrics.items() if math.isfinite(value)}
+
+
+def compare_on_test(inputs: JobInputs, result: MergeResult) -> dict[str, Any]:
+    """Target-test metrics of the merged model and of every pool member, best single named."""
+    test = inputs.splits["test"]
+    merged_model = inputs.theta0.build_model()
+    merged_model.load_state_dict(result.state)
+    merged = _finite(evaluate(merged_model, test))
+    singles = {
+        checkpoint_id: _finite(evaluate(ckpt.build_model(), test))
+        for checkpoint_id, ckpt in zip(inputs.member_ids, inputs.members, strict=True)
+    }
+    best_id = min(singles, key=lambda checkpoint_id: singles[checkpoint_id].get("ade", math.inf))
+    labels = [member["label"] for member in result.lineage["members"]]
+    return {
+        "target_test": {
+            "samples": len(test),
+            "merged": merged,
+            "best_single": {
+                "checkpoint_id": best_id,
+                "label": labels[inputs.member_ids.index(best_id)],
+                "rule": BEST_SINGLE_RULE,
+                "metrics": singles[best_id],
+            },
+            "members": singles,
+        },
+        "history": result.history,
+    }
+
+
+def register_model(
+    store: MetadataStore,
+    blobs: BlobStore,
+    job_id: str,
+    inputs: JobInputs,
+    result: MergeResult,
+    metrics: dict[str, Any],
+) -> ModelRecord:
+    """The merged state as a `merged` checkpoint (blob, then row), then its model row."""
+    labels = [member["label"] for member in result.lineage["members"]]
+    ids_by_label = dict(zip(labels, inputs.member_ids, strict=True))
+    weights = (
+        None
+        if result.weights is None
+        else {ids_by_label[label]: groups for label, groups in result.weights.items()}
+    )
+    lineage = {
+        **result.lineage,
+        "checkpoint_ids": inputs.member_ids,
+        "theta0_checkpoint_id": inputs.theta0_id,
+        "target_dataset_id": inputs.dataset.id,
+        "job_id": job_id,
+        "members": [
+            {**member, "checkpoint_id": checkpoint_id}
+            for member, checkpoint_id in zip(
+                result.lineage["members"], inputs.member_ids, strict=True
+            )
+        ],
+        "weights": weights,
+    }
+    merged_metrics = metrics["target_test"]["merged"]
+    meta = CheckpointMeta(
+        component=inputs.members[0].meta.component,
+        domain=inputs.dataset.name,
+        selection="merged",
+        epoch=None,
+        metrics=merged_metrics,
+        theta0_sha256=inputs.theta0.meta.theta0_sha256,
+        lineage=lineage,
+    )
+    data = checkpoint_to_bytes(
+        Checkpoint(inputs.theta0.architecture, inputs.theta0.config, meta, result.state)
+    )
+    # Blob before rows: a crash in between leaves an orphan blob the startup sweep removes.
+    key = blobs.put(data)
+    record, _ = store.add_checkpoint(
+        NewCheckpoint(
+            sha256=sha256_hex(data),
+            architecture=inputs.theta0.architecture,
+            component=meta.component,
+            domain=meta.domain,
+            selection="merged",
+            epoch=None,
+            metrics=merged_metrics,
+            theta0_sha256=meta.theta0_sha256,
+            size=len(data),
+            blob_key=key,
+        )
+    )
+    return store.add_model(
+        NewModel(
+            checkpoint_id=record.id,
+            job_id=job_id,
+            lineage=lineage,
+            weights=weights,
+            metrics=metrics["target_test"],
+        )
+    )

@@ -1,0 +1,77 @@
+"""`POST /plan`: world-frame histories in, world-frame 12-step plans out."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, Request
+from pydantic import BaseModel, ConfigDict, Field
+
+from immp_core import OBS_STEPS
+from immp_core.planning import Scene
+from service import planning
+from service.deps import BlobStoreDep, MetadataStoreDep, UserToken
+
+MAX_SCENES = 256
+MAX_NEIGHBORS = 64
+
+router = APIRouter(tags=["plan"])
+
+# [x, y] in metres, or null for a missing point.
+Point = Annotated[list[float], Field(min_length=2, max_length=2)] | None
+History = Annotated[list[Point], Field(min_length=OBS_STEPS, max_length=OBS_STEPS)]
+
+
+class NeighborIn(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    history: History
+
+
+class SceneIn(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    ego_history: History = Field(
+        description="8 points, oldest first, 0.4 s apart; the last one present"
+    )
+    neighbors: list[NeighborIn] = Field(default_factory=list, max_length=MAX_NEIGHBORS)
+
+
+class PlanIn(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    model_id: str = Field(min_length=1, max_length=64)
+    scenes: list[SceneIn] = Field(min_length=1, max_length=MAX_SCENES)
+
+
+class PlanOut(BaseModel):
+    model_id: str
+    plans: list[list[list[float]]] = Field(
+        description="per scene 12 world-frame [x, y], 0.4 s apart"
+    )
+
+
+def get_model_cache(request: Request) -> planning.ModelCache:
+    cache: planning.ModelCache = request.app.state.model_cache
+    return cache
+
+
+ModelCacheDep = Annotated[planning.ModelCache, Depends(get_model_cache)]
+
+
+@router.post("/plan")
+def plan(
+    body: PlanIn,
+    store: MetadataStoreDep,
+    blobs: BlobStoreDep,
+    cache: ModelCacheDep,
+    _token: UserToken,
+) -> PlanOut:
+    """Plan for every scene with a merged model (cached after its first use)."""
+    scenes = [
+        Scene(scene.ego_history, [neighbor.history for neighbor in scene.neighbors])
+        for scene in body.scenes
+    ]
+    return PlanOut(
+        model_id=body.model_id, plans=planning.plan(store, blobs, cache, body.model_id, scenes)
+    )

@@ -9,9 +9,11 @@ from fastapi import FastAPI
 
 from service import lifecycle
 from service.body_limit import BodyLimitMiddleware
+from service.jobs.local import LocalExecutor
 from service.metrics import MetricsMiddleware, RequestMetrics
+from service.planning import ModelCache
 from service.problems import install_problem_handlers
-from service.routes import admin, checkpoints, datasets, health
+from service.routes import admin, checkpoints, datasets, health, jobs, models, plan
 from service.settings import Settings
 from service.stores.blobs import blob_store_for_url
 from service.stores.metadata import metadata_store_for_url
@@ -31,11 +33,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
     metadata_store = metadata_store_for_url(settings.db_url)
     blob_store = blob_store_for_url(settings.blobs_url)
+    executor = LocalExecutor(metadata_store, settings.db_url, settings.blobs_url)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         lifecycle.start(settings, metadata_store, blob_store)
+        executor.start()
         yield
+        executor.shutdown()
 
     app = FastAPI(
         title="IMMP Zoo",
@@ -47,6 +52,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.metadata_store = metadata_store
     app.state.blob_store = blob_store
+    app.state.executor = executor
+    app.state.model_cache = ModelCache()
     app.state.request_metrics = RequestMetrics()
     # Added last is outermost: metrics also count the 413s of the body limit.
     app.add_middleware(
@@ -54,6 +61,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.add_middleware(MetricsMiddleware, metrics=app.state.request_metrics)
     install_problem_handlers(app)
-    for module in (health, checkpoints, datasets, admin):
+    for module in (health, checkpoints, datasets, admin, jobs, models, plan):
         app.include_router(module.router)
     return app

@@ -214,7 +214,9 @@ def test_job_runs_to_a_model_that_plans(module_service_env, pool) -> None:
 
 def test_closed_form_method_has_no_learned_weights(module_service_env, pool) -> None:
     env = module_service_env
-    r = env.http.post("/merge-jobs", headers=env.auth(), json=job_body(pool, method="average", epochs=None))
+    r = env.http.post(
+        "/merge-jobs", headers=env.auth(), json=job_body(pool, method="average", epochs=None)
+    )
     assert r.status_code == 202, r.text
     job = wait_for(env, r.json()["id"], finished)
     assert job["status"] == "succeeded", (job["error"], job["log_tail"])

@@ -15,6 +15,7 @@ from service.stores.records import JobStatus
 WRITE_INTERVAL_S = 0.5
 # Beats continue while no step reports (loading data, evaluating), so a quiet job looks alive.
 HEARTBEAT_INTERVAL_S = 2.0
+PARENT_CHECK_INTERVAL_S = 0.25
 LOG_LINES_KEPT = 200
 
 
@@ -51,11 +52,21 @@ class JobReporter:
         self._beat.join(timeout=5)
 
     def _heartbeat(self) -> None:
-        while not self._stop.wait(HEARTBEAT_INTERVAL_S):
-            if os.getppid() != self.parent_pid:
-                # The server died (SIGKILL, OOM): its successor re-runs or fails this job.
-                os._exit(3)
-            self.store.update_job(self.job_id, heartbeat_at=now())
+        last_beat = time.monotonic()
+        while not self._stop.wait(PARENT_CHECK_INTERVAL_S):
+            self.check_parent()
+            if time.monotonic() - last_beat >= HEARTBEAT_INTERVAL_S:
+                last_beat = time.monotonic()
+                self.store.update_job(self.job_id, heartbeat_at=now())
+
+    def check_parent(self) -> None:
+        """Exit at once if the server that spawned this worker is gone.
+
+        Its successor re-runs or fails the job and sweeps unreferenced blobs at startup,
+        so an orphan must neither write rows nor blobs after that.
+        """
+        if os.getppid() != self.parent_pid:
+            os._exit(3)
 
     def log(self, message: str) -> None:
         stamp = now().strftime("%H:%M:%S")

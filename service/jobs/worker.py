@@ -78,6 +78,7 @@ def run_job(store: MetadataStore, blobs: BlobStore, job_id: str, parent_pid: int
             metrics = compare_on_test(inputs, result)
             if store.get_job(job_id).status is JobStatus.CANCELLED:
                 raise OperationCancelledError("cancelled after merging, before registering")
+            reporter.check_parent()
             model = register_model(store, blobs, job_id, inputs, result, metrics)
             merged, best = metrics["target_test"]["merged"], metrics["target_test"]["best_single"]
             reporter.progress(1.0, reporter.loss)

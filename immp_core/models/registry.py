@@ -41,5 +41,3 @@ def build(name: str, config: dict[str, Any] | None = None) -> Planner:
     except TypeError as exc:
         raise UnknownNameError(f"bad config for architecture '{name}': {exc}") from exc
     return cls(cfg)
-
-

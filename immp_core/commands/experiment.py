@@ -1,0 +1,99 @@
+"""`immp experiment`: the paper's Table 1 for one target and backbone, written to a folder."""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+import time
+from pathlib import Path
+
+from immp_core.data.domains import load_split
+from immp_core.experiment.budget import GRANULARITIES, POOL_COMPOSITIONS, Budget
+from immp_core.experiment.plots import plot_sample_plans, plot_weight_heatmap
+from immp_core.experiment.report import write_reports
+from immp_core.experiment.runner import run_experiment
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("experiment", help="run every Table 1 method on a target")
+    parser.add_argument("--target", required=True)
+    parser.add_argument("--arch", required=True)
+    parser.add_argument("--seeds", type=int, default=3, help="number of seeds (0, 1, ...)")
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--pool-dir", type=Path, help="pool to build or reuse (default OUT/pool)")
+    parser.add_argument(
+        "--granularity",
+        action="append",
+        choices=GRANULARITIES,
+        help="extra IMMP granularities to run besides 'module' (ablation)",
+    )
+    parser.add_argument(
+        "--pool",
+        choices=POOL_COMPOSITIONS,
+        default=Budget.pool,
+        help="pool composition the merges use (ablation)",
+    )
+    defaults = Budget()
+    for name in (
+        "pretrain_epochs",
+        "interval",
+        "max_source_samples",
+        "target_epochs",
+        "dg_max_samples",
+        "merge_epochs",
+        "finetune_epochs",
+        "patience",
+        "batch_size",
+    ):
+        parser.add_argument(
+            f"--{name.replace('_', '-')}", type=int, default=getattr(defaults, name)
+        )
+    parser.add_argument("--device", default=None)
+    parser.set_defaults(handler=experiment)
+
+
+def experiment(args: argparse.Namespace) -> int:
+    started = time.perf_counter()
+    budget = Budget(
+        pretrain_epochs=args.pretrain_epochs,
+        interval=args.interval,
+        max_source_samples=args.max_source_samples,
+        target_epochs=args.target_epochs,
+        dg_max_samples=args.dg_max_samples,
+        merge_epochs=args.merge_epochs,
+        finetune_epochs=args.finetune_epochs,
+        patience=args.patience,
+        batch_size=args.batch_size,
+        pool=args.pool,
+    )
+    if args.seeds < 1:
+        print("immp: error: --seeds must be at least 1", file=sys.stderr)
+        return 2
+    granularities = ["module", *[g for g in (args.granularity or []) if g != "module"]]
+    result = run_experiment(
+        args.target,
+        args.arch,
+        list(range(args.seeds)),
+        args.pool_dir or args.out / "pool",
+        budget=budget,
+        granularities=granularities,
+        device=args.device,
+    )
+    command = "immp " + shlex.join(sys.argv[1:])
+    write_reports(result, args.out, command=command, wall_seconds=time.perf_counter() - started)
+    immp_runs = [run for run in result.runs if run.method == "immp"]
+    title = f"{args.target} / {args.arch}"
+    if immp_runs and immp_runs[0].weights:
+        plot_weight_heatmap(
+            immp_runs[0].weights, args.out / "weights.png", f"IMMP merge weights, {title} (seed 0)"
+        )
+    chosen = ("Constant velocity", "Target only", "Ensemble-WTA", "IMMP", "IMMP + Finetune")
+    plot_sample_plans(
+        load_split(args.target, "test"),
+        {label: plan.numpy() for label, plan in result.plans.items() if label in chosen},
+        args.out / "plans.png",
+        f"{title}: test plans (seed 0)",
+    )
+    print((args.out / "results.md").read_text())
+    return 0

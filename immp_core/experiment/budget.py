@@ -1,0 +1,32 @@
+"""How much training an experiment spends where: one record, written next to the results."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+POOL_COMPOSITIONS = ("best_ade", "all_metrics", "all_metrics_epochs")
+GRANULARITIES = ("model", "module", "parameter")
+
+
+@dataclass(frozen=True)
+class Budget:
+    """Epochs, sample caps and batch size of every training in an experiment."""
+
+    pretrain_epochs: int = 6  # per stage, per source (the pool is built once per target)
+    interval: int = 2  # every interval-th epoch joins the pool
+    max_source_samples: int = 3000  # seeded subset of each source's train split
+    target_epochs: int = 30  # target-only training (best epoch on target val kept)
+    dg_max_samples: int = 6000  # domain generalisation: all sources' train, capped
+    merge_epochs: int = 20  # learned-merge weight epochs (early stopping on target val)
+    finetune_epochs: int = 15  # IMMP + fine-tune and domain adaptation
+    patience: int = 5
+    batch_size: int = 128
+    pool: str = "all_metrics_epochs"  # which checkpoints of the pool the merges use
+
+    def pool_selections(self) -> tuple[str, ...] | None:
+        """The selections the pool composition admits (None: all of them)."""
+        if self.pool == "best_ade":
+            return ("best_ade",)
+        if self.pool == "all_metrics":
+            return ("best_ade", "best_fde", "best_cr", "best_mr")
+        return None

@@ -1,0 +1,50 @@
+"""Pictures of an experiment: learned merge weights (source x module) and sample plans."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from immp_core.data.plots import plot_scenes
+from immp_core.data.samples import SampleSet
+
+
+def plot_weight_heatmap(weights: dict[str, dict[str, float]], out: Path, title: str) -> None:
+    """Two panels: every checkpoint x group, and the sum per source domain x group."""
+    members = list(weights)
+    groups = list(next(iter(weights.values())))
+    grid = np.array([[weights[m][g] for g in groups] for m in members])
+    per_source: dict[str, np.ndarray] = defaultdict(lambda: np.zeros(len(groups)))
+    for member, row in zip(members, grid, strict=True):
+        per_source[member.split(":")[0].split("/")[0]] += row
+    sources = list(per_source)
+    summed = np.array([per_source[s] for s in sources])
+    height = max(3.0, 0.28 * len(members) + 1.5)
+    fig, axes = plt.subplots(1, 2, figsize=(12, height), gridspec_kw={"width_ratios": [1, 1]})
+    for ax, data, labels, name in (
+        (axes[0], grid, members, "per checkpoint"),
+        (axes[1], summed, sources, "summed per source"),
+    ):
+        bound = float(np.abs(data).max()) or 1.0
+        image = ax.imshow(data, cmap="RdBu_r", vmin=-bound, vmax=bound, aspect="auto")
+        ax.set_xticks(range(len(groups)), groups)
+        ax.set_yticks(range(len(labels)), labels, fontsize=7 if len(labels) > 12 else 9)
+        ax.set_title(f"merge weight w, {name}")
+        for (i, j), value in np.ndenumerate(data):
+            if data.shape[0] <= 16:
+                ax.text(j, i, f"{value:.2f}", ha="center", va="center", fontsize=7)
+        fig.colorbar(image, ax=ax, shrink=0.8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def plot_sample_plans(test: SampleSet, plans: dict[str, np.ndarray], out: Path, title: str) -> None:
+    plot_scenes(test, out, title=title, count=6, seed=0, plans=plans)

@@ -1,0 +1,104 @@
+"""Table 1 files: results.json (everything), results.csv and results.md (mean ± std over seeds)."""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections import defaultdict
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from immp_core.experiment.runner import ExperimentResult
+
+TABLE_METRICS = ("ade", "cr", "fde", "mr", "jerk")  # the paper's column order, then jerk
+CR_NOTE = (
+    "CR = colliding (neighbour, step) pairs (plan to the neighbour's ground-truth position "
+    "closer than 0.6 m) / valid (neighbour, step) pairs, averaged over test samples that "
+    "have at least one valid pair."
+)
+
+
+def summarise(result: ExperimentResult) -> list[dict[str, Any]]:
+    """One row per method in run order: mean and std of each metric over seeds."""
+    grouped: dict[str, list[Any]] = defaultdict(list)
+    for run in result.runs:
+        grouped[run.method].append(run)
+    rows = []
+    for method, runs in grouped.items():
+        row: dict[str, Any] = {
+            "method": method,
+            "label": runs[0].label,
+            "cost": runs[0].cost,
+            "seeds": len(runs),
+            "seconds": float(np.mean([r.seconds for r in runs])),
+        }
+        for metric in TABLE_METRICS:
+            values = np.array([r.metrics[metric] for r in runs])
+            row[metric] = float(values.mean())
+            row[f"{metric}_std"] = float(values.std(ddof=1)) if len(values) > 1 else 0.0
+        rows.append(row)
+    return rows
+
+
+def _cell(row: dict[str, Any], metric: str) -> str:
+    fmt = "{:.2e}" if metric == "cr" else "{:.4f}"
+    text = fmt.format(row[metric])
+    return text + (" ± " + fmt.format(row[f"{metric}_std"]) if row["seeds"] > 1 else "")
+
+
+def write_reports(
+    result: ExperimentResult, out_dir: Path, *, command: str, wall_seconds: float
+) -> list[dict[str, Any]]:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows = summarise(result)
+    payload = {
+        "target": result.target,
+        "architecture": result.architecture,
+        "seeds": result.seeds,
+        "sources": result.sources,
+        "pool_members": result.pool_members,
+        "budget": asdict(result.budget),
+        "command": command,
+        "wall_seconds": wall_seconds,
+        "pool_seconds": result.pool_seconds,
+        "cr_definition": CR_NOTE,
+        "summary": rows,
+        "runs": [asdict(run) for run in result.runs],
+    }
+    (out_dir / "results.json").write_text(json.dumps(payload, indent=1))
+    with (out_dir / "results.csv").open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    best = {m: min(r[m] for r in rows) for m in TABLE_METRICS}
+    lines = [
+        f"# {result.target} / {result.architecture}: target test split",
+        "",
+        f"Seeds {result.seeds}; sources {', '.join(result.sources)}; "
+        f"pool of {len(result.pool_members)} checkpoints ({result.budget.pool}).",
+        "",
+        "| Method | ADE ↓ | Col. Rate ↓ | FDE ↓ | Miss Rate ↓ | Jerk ↓ | Cost | s/seed |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for row in rows:
+        cells = [
+            f"**{_cell(row, m)}**" if row[m] == best[m] else _cell(row, m) for m in TABLE_METRICS
+        ]
+        lines.append(
+            f"| {row['label']} | {' | '.join(cells)} | x{row['cost']} | {row['seconds']:.0f} |"
+        )
+    lines += [
+        "",
+        CR_NOTE,
+        "",
+        f"Command: `{command}`",
+        "",
+        f"Wall time: {wall_seconds / 60:.1f} min (pool building {result.pool_seconds / 60:.1f} "
+        "min of it). Budget: " + ", ".join(f"{k}={v}" for k, v in asdict(result.budget).items()),
+        "",
+    ]
+    (out_dir / "results.md").write_text("\n".join(lines))
+    return rows

@@ -1,0 +1,275 @@
+"""Run every method of Table 1 for one target and backbone, over seeds, on the target TEST split.
+
+The checkpoint pool is built once per target (seed 0, the shared theta_0) and reused by
+every seed and method; it is never rebuilt when it already holds a source. Seeds vary
+batch order and what trains from theta_0 (target only, DG, DA, merges, fine-tunes).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from immp_core.baselines.constant_velocity import constant_velocity_plan
+from immp_core.data.batch import iterate_batches
+from immp_core.data.domains import load_domain, sources_for
+from immp_core.device import resolve_device
+from immp_core.evaluate import PlanFunction, evaluate
+from immp_core.experiment import training_baselines
+from immp_core.experiment.budget import Budget
+from immp_core.merge import run_merge
+from immp_core.merge.ensemble import ensemble_avg, ensemble_wta
+from immp_core.merge.finetune import finetune
+from immp_core.models.base import Planner
+from immp_core.pool import Pool, load_pool, read_manifest
+from immp_core.pretrain import pretrain_domain
+
+# Table rows in the paper's order: (key, label).
+METHODS = (
+    ("constant_velocity", "Constant velocity"),
+    ("domain_generalization", "Domain Generalization"),
+    ("domain_adaptation", "Domain Adaptation"),
+    ("target_only", "Target only"),
+    ("ensemble_wta", "Ensemble-WTA"),
+    ("ensemble_avg", "Ensemble-AVG"),
+    ("average", "Averaging"),
+    ("task_arithmetic", "Task Arithmetic"),
+    ("ties", "TIES"),
+    ("immp", "IMMP"),
+    ("immp_finetune", "IMMP + Finetune"),
+)
+
+
+@dataclass
+class MethodRun:
+    """One method, one seed: its test metrics, inference cost and wall time."""
+
+    method: str
+    label: str
+    seed: int
+    metrics: dict[str, float]
+    cost: int
+    seconds: float
+    weights: dict[str, dict[str, float]] | None = None
+
+
+@dataclass
+class ExperimentResult:
+    target: str
+    architecture: str
+    seeds: list[int]
+    sources: list[str]
+    pool_members: list[str]
+    budget: Budget
+    runs: list[MethodRun] = field(default_factory=list)
+    pool_seconds: float = 0.0
+    plans: dict[str, torch.Tensor] = field(default_factory=dict)  # seed 0 test plans
+
+
+def build_pool(
+    architecture: str,
+    target: str,
+    pool_dir: Path,
+    budget: Budget,
+    device: torch.device,
+    config: dict[str, Any] | None = None,
+) -> float:
+    """Pre-merge every source of `target` that the pool does not hold yet; seconds spent."""
+    start = time.perf_counter()
+    held = {entry["domain"] for entry in read_manifest(pool_dir)["entries"]}
+    for source in sources_for(target):
+        if source in held:
+            continue
+        pretrain_domain(
+            architecture,
+            source,
+            pool_dir,
+            epochs=budget.pretrain_epochs,
+            interval=budget.interval,
+            seed=0,
+            config=config,
+            batch_size=budget.batch_size,
+            max_train_samples=budget.max_source_samples,
+            device=device,
+        )
+    return time.perf_counter() - start
+
+
+def run_experiment(
+    target: str,
+    architecture: str,
+    seeds: Sequence[int],
+    pool_dir: Path,
+    *,
+    budget: Budget,
+    granularities: Sequence[str] = ("module",),
+    config: dict[str, Any] | None = None,
+    device: str | None = None,
+) -> ExperimentResult:
+    """Every method of `METHODS` (+ IMMP at extra granularities) for each seed."""
+    target_device = resolve_device(device)
+    pool_seconds = build_pool(architecture, target, pool_dir, budget, target_device, config)
+    splits = load_domain(target)
+    sources = sources_for(target)
+    pool = load_pool(pool_dir, domains=sources, selections=budget.pool_selections())
+    per_source_best = load_pool(pool_dir, domains=sources, selections=["best_ade"]).members
+    result = ExperimentResult(
+        target,
+        architecture,
+        list(seeds),
+        sources,
+        [f"{m.meta.domain}:{m.meta.selection}:{m.meta.epoch}" for m in pool.members],
+        budget,
+        pool_seconds=pool_seconds,
+    )
+
+    def record(
+        key: str,
+        label: str,
+        seed: int,
+        model: nn.Module | PlanFunction,
+        cost: int,
+        started: float,
+        weights: dict[str, dict[str, float]] | None = None,
+    ) -> None:
+        metrics = evaluate(model, splits["test"], device=target_device)
+        result.runs.append(
+            MethodRun(key, label, seed, metrics, cost, time.perf_counter() - started, weights)
+        )
+        print(
+            f"[{target}/{architecture} seed {seed}] {label:<28} ADE {metrics['ade']:.4f} "
+            f"FDE {metrics['fde']:.4f} CR {metrics['cr']:.2e} MR {metrics['mr']:.3f}",
+            flush=True,
+        )
+        if seed == seeds[0]:
+            result.plans[label] = _test_plans(model, splits["test"], target_device)
+
+    for seed in seeds:
+        _run_seed(
+            seed,
+            pool,
+            per_source_best,
+            splits,
+            sources,
+            budget,
+            granularities,
+            target_device,
+            record,
+        )
+    return result
+
+
+Recorder = Callable[..., None]
+
+
+def _run_seed(
+    seed: int,
+    pool: Pool,
+    per_source_best: list[Any],
+    splits: dict[str, Any],
+    sources: list[str],
+    budget: Budget,
+    granularities: Sequence[str],
+    device: torch.device,
+    record: Recorder,
+) -> None:
+    train, val = splits["train"], splits["val"]
+    now = time.perf_counter
+    started = now()
+    record("constant_velocity", "Constant velocity", seed, constant_velocity_plan, 1, started)
+
+    started = now()
+    generalized = training_baselines.domain_generalization(
+        pool.theta0, sources, seed=seed, budget=budget, device=device
+    )
+    record("domain_generalization", "Domain Generalization", seed, generalized, 1, started)
+    started = now()
+    adapted = training_baselines.domain_adaptation(
+        generalized, train, val, seed=seed, budget=budget, device=device
+    )
+    record("domain_adaptation", "Domain Adaptation", seed, adapted, 1, started)
+    started = now()
+    alone = training_baselines.target_only(
+        pool.theta0, train, val, seed=seed, budget=budget, device=device
+    )
+    record("target_only", "Target only", seed, alone, 1, started)
+
+    started = now()
+    wta = ensemble_wta(per_source_best, val, device=device)
+    record("ensemble_wta", "Ensemble-WTA", seed, wta.model, wta.inference_cost, started)
+    started = now()
+    avg = ensemble_avg(per_source_best)
+    record("ensemble_avg", "Ensemble-AVG", seed, avg.model, avg.inference_cost, started)
+
+    common = {"seed": seed, "batch_size": budget.batch_size}
+    for method, label in (
+        ("average", "Averaging"),
+        ("task_arithmetic", "Task Arithmetic"),
+        ("ties", "TIES"),
+    ):
+        started = now()
+        merged = run_merge(method, pool.theta0, pool.members, train, val, common, device=device)
+        record(method, label, seed, _model_with(pool, merged.state), 1, started)
+
+    for granularity in granularities:
+        started = now()
+        merged = run_merge(
+            "immp",
+            pool.theta0,
+            pool.members,
+            train,
+            val,
+            {
+                **common,
+                "granularity": granularity,
+                "epochs": budget.merge_epochs,
+                "patience": budget.patience,
+            },
+            device=device,
+        )
+        suffix = "" if granularity == "module" else f" ({granularity}-level)"
+        model = _model_with(pool, merged.state)
+        record(
+            "immp" if not suffix else f"immp_{granularity}",
+            f"IMMP{suffix}",
+            seed,
+            model,
+            1,
+            started,
+            merged.weights,
+        )
+        if granularity != "module":
+            continue
+        started = now()
+        finetune(
+            model,
+            train,
+            val,
+            epochs=budget.finetune_epochs,
+            lr=1e-3,
+            patience=budget.patience,
+            batch_size=budget.batch_size,
+            seed=seed,
+            device=device,
+        )
+        record("immp_finetune", "IMMP + Finetune", seed, model, 1, started)
+
+
+def _model_with(pool: Pool, state: dict[str, torch.Tensor]) -> Planner:
+    model = pool.theta0.build_model()
+    model.load_state_dict(state)
+    return model
+
+
+def _test_plans(model: nn.Module | PlanFunction, test: Any, device: torch.device) -> torch.Tensor:
+    """Plans for every test sample (for the picture of sample plans)."""
+    if isinstance(model, nn.Module):
+        model.eval()
+    with torch.no_grad():
+        return torch.cat([model(b.to(device)).cpu() for b in iterate_batches(test, 256)])

@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 run: $(STAMP)
-	$(VENV)/bin/immp data list
+	$(VENV)/bin/immp quickstart
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check immp_core service tests benchmarks

@@ -66,7 +66,7 @@ def token_create(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: Any) -> None:
-    """Add `serve`, `db` and `token` to the `immp` command (entry point group `immp.cli`)."""
+    """Add `serve`, `db`, `token`, `quickstart`, `demo` to `immp` (entry points `immp.cli`)."""
     serve_parser = subparsers.add_parser("serve", help="run the model-zoo HTTP service")
     serve_parser.add_argument("--host", default="127.0.0.1")
     serve_parser.add_argument("--port", type=int, default=8000)
@@ -86,3 +86,34 @@ def register(subparsers: Any) -> None:
     create_parser.add_argument("--name", default=None, help="a label for the token")
     _data_dir_option(create_parser)
     create_parser.set_defaults(handler=token_create)
+
+    # The main job and its walk-through (service/bootstrap.py, service/demo.py).
+    quick_parser = subparsers.add_parser(
+        "quickstart", help="build a quick pool on first start, register it, serve (`make run`)"
+    )
+    quick_parser.add_argument("--host", default="127.0.0.1")
+    quick_parser.add_argument("--port", type=int, default=8000)
+    _data_dir_option(quick_parser)
+    quick_parser.set_defaults(handler=_quickstart)
+
+    demo_parser = subparsers.add_parser(
+        "demo", help="walk through upload -> merge job -> /plan against a running service"
+    )
+    demo_parser.add_argument("--url", default="http://127.0.0.1:8000")
+    demo_parser.add_argument("--token", default=None, help="default: DATA_DIR/admin-token")
+    demo_parser.add_argument("--data-dir", type=Path, default=Path(".immp"))
+    demo_parser.add_argument("--epochs", type=int, default=5, help="merge-weight epochs")
+    demo_parser.set_defaults(handler=_demo)
+
+
+def _quickstart(args: argparse.Namespace) -> int:
+    # Imported on use: the pre-merging stack is heavy and other verbs do not need it.
+    from service.bootstrap import quickstart
+
+    return quickstart(args)
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from service.demo import demo
+
+    return demo(args)

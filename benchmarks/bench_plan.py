@@ -1,0 +1,189 @@
+"""`/plan` over HTTP against the same model's in-process forward, at 1 and 32 clients.
+
+A merged-model stand-in (the GameTheoretic planner at the paper's hidden size 64) is
+registered in a fresh data directory, `immp serve` runs it in a child process on
+127.0.0.1, and real THÖR scenes are planned one scene per request. The same scenes go
+through `plan_world` in this process with the same number of threads. Printed: p50 / p99
+latency and throughput of both, and HTTP / in-process as ratios. Not a test.
+
+    .venv/bin/python benchmarks/bench_plan.py [--requests 200]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import httpx
+import numpy as np
+import torch
+
+from immp_core.checkpoints import Checkpoint, CheckpointMeta, checkpoint_to_bytes, read_header
+from immp_core.planning import Scene, plan_world
+from immp_core.pretrain import initial_checkpoint
+from service import schema
+from service.auth import create_token
+from service.bootstrap import checkpoint_metadata
+from service.checkpoints import register_checkpoint
+from service.demo import scene_at, thor_table
+from service.settings import Settings
+from service.stores.blobs import blob_store_for_url
+from service.stores.metadata import metadata_store_for_url
+from service.stores.records import NewModel, Role
+from service.stores.sql import create_sql_engine
+
+REPO = Path(__file__).resolve().parents[1]
+CLIENTS = (1, 32)
+
+
+def register_model(data_dir: Path) -> tuple[str, str, Checkpoint]:
+    """A model row backed by a `merged` checkpoint; returns (model id, user token, ckpt)."""
+    settings = Settings(data_dir=data_dir)
+    engine = create_sql_engine(settings.db_url)
+    schema.upgrade(engine)
+    engine.dispose()
+    store = metadata_store_for_url(settings.db_url)
+    blobs = blob_store_for_url(settings.blobs_url)
+    theta0 = initial_checkpoint("gametheoretic", {"hidden": 64}, seed=0)
+    generator = torch.Generator().manual_seed(1)
+    state = {
+        k: v + 0.01 * torch.randn(v.shape, generator=generator) for k, v in theta0.state.items()
+    }
+    meta = CheckpointMeta("planner", "bench", "merged", None, {}, theta0.meta.theta0_sha256)
+    merged = Checkpoint(theta0.architecture, theta0.config, meta, state)
+    records = []
+    for ckpt in (theta0, merged):
+        data = checkpoint_to_bytes(ckpt)
+        header_json = json.dumps(checkpoint_metadata(read_header(data)))
+        record, _ = register_checkpoint(
+            store, blobs, data, header_json, filename=None, max_bytes=settings.max_upload_bytes
+        )
+        records.append(record)
+    model = store.add_model(
+        NewModel(checkpoint_id=records[1].id, job_id=None, lineage={}, weights=None, metrics={})
+    )
+    token, _ = create_token(store, "bench", Role.USER)
+    return model.id, token, merged
+
+
+def percentile_ms(samples: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(samples) * 1e3, q))
+
+
+def run_clients(
+    clients: int, requests: int, call: Callable[[int], None]
+) -> tuple[list[float], float]:
+    """Per-call latencies and total wall time of `requests` calls spread over `clients` threads."""
+    latencies: list[float] = []
+    lock = threading.Lock()
+
+    def client(index: int) -> None:
+        mine = []
+        for i in range(index, requests, clients):
+            start = time.perf_counter()
+            call(i)
+            mine.append(time.perf_counter() - start)
+        with lock:
+            latencies.extend(mine)
+
+    threads = [threading.Thread(target=client, args=(k,)) for k in range(clients)]
+    start = time.perf_counter()
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    return latencies, time.perf_counter() - start
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--requests", type=int, default=200, help="requests per setting")
+    args = parser.parse_args()
+
+    table = thor_table()
+    scenes_json = [scene_at(table, f)[0] for f in np.linspace(0.05, 0.9, 16)]
+    scenes = [Scene(s["ego_history"], [n["history"] for n in s["neighbors"]]) for s in scenes_json]
+    with tempfile.TemporaryDirectory() as tmp:
+        model_id, token, merged = register_model(Path(tmp) / "immp")
+        with socket.socket() as sock:
+            sock.bind(("127.0.0.1", 0))
+            port = sock.getsockname()[1]
+        server = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "immp_core.cli",
+                "serve",
+                "--port",
+                str(port),
+                "--data-dir",
+                str(Path(tmp) / "immp"),
+            ],
+            cwd=REPO,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        url = f"http://127.0.0.1:{port}"
+        try:
+            deadline = time.monotonic() + 60
+            while True:
+                try:
+                    if httpx.get(f"{url}/readyz").status_code == 200:
+                        break
+                except httpx.TransportError:
+                    pass
+                if time.monotonic() > deadline:
+                    raise SystemExit("server did not start")
+                time.sleep(0.2)
+            headers = {"Authorization": f"Bearer {token}"}
+            local = threading.local()
+
+            def over_http(i: int) -> None:
+                if not hasattr(local, "client"):
+                    local.client = httpx.Client(base_url=url, headers=headers, timeout=60)
+                body = {"model_id": model_id, "scenes": [scenes_json[i % len(scenes_json)]]}
+                response = local.client.post("/plan", json=body)
+                response.raise_for_status()
+
+            model = merged.build_model()
+
+            def in_process(i: int) -> None:
+                plan_world(model, [scenes[i % len(scenes)]])
+
+            over_http(0)  # the server builds and caches the model on its first call
+            in_process(0)
+            print(
+                f"torch threads {torch.get_num_threads()}, {args.requests} requests of 1 scene each"
+            )
+            print(f"{'clients':>7s} {'path':>10s} {'p50 ms':>8s} {'p99 ms':>8s} {'req/s':>8s}")
+            for clients in CLIENTS:
+                results = {}
+                for name, call in (("http", over_http), ("in-process", in_process)):
+                    latencies, wall = run_clients(clients, args.requests, call)
+                    results[name] = (
+                        percentile_ms(latencies, 50),
+                        percentile_ms(latencies, 99),
+                        args.requests / wall,
+                    )
+                    p50, p99, rate = results[name]
+                    print(f"{clients:7d} {name:>10s} {p50:8.2f} {p99:8.2f} {rate:8.1f}")
+                http, direct = results["http"], results["in-process"]
+                print(
+                    f"{clients:7d} {'http/in-proc':>10s} {http[0] / direct[0]:7.2f}x "
+                    f"{http[1] / direct[1]:7.2f}x {http[2] / direct[2]:7.2f}x"
+                )
+        finally:
+            server.terminate()
+            server.wait(timeout=30)
+
+
+if __name__ == "__main__":
+    main()

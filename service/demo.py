@@ -1,0 +1,167 @@
+"""`immp demo`: a guided walk through the service, as a user's script would do it.
+
+Upload a real target recording (a THÖR run cut into the upload table format) ->
+submit a merge job over the registered pool (progress printed) -> read the merged
+model's lineage and target-test metrics -> `/plan` for scenes of the recording's test span.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+
+from immp_core import OBS_STEPS, PRED_STEPS
+from immp_core.data.domains import data_root
+from immp_core.data.readers.table import read_table
+from immp_core.data.readers.thor import read_thor
+from immp_core.data.tracks import to_grid
+
+THOR_RUN = Path("thor") / "thor1" / "exp-1-run-2.csv"
+# THÖR times are seconds with two decimals: frames at 100 fps are exact integers.
+THOR_FPS = 100.0
+TERMINAL = ("succeeded", "failed", "cancelled")
+
+
+def thor_table(path: Path | None = None) -> bytes:
+    """A shipped THÖR run as an upload CSV `frame,agent_id,x,y` (frame = time * 100)."""
+    tracks = read_thor(path or data_root() / THOR_RUN)
+    frames = np.round(tracks.t * THOR_FPS).astype(np.int64)
+    rows = [
+        f"{frame},{agent},{x:.4f},{y:.4f}"
+        for frame, agent, x, y in zip(frames, tracks.agent_id, tracks.x, tracks.y, strict=True)
+    ]
+    return ("frame,agent_id,x,y\n" + "\n".join(rows) + "\n").encode()
+
+
+def scene_at(table: bytes, fraction: float) -> tuple[dict[str, Any], list[list[float]]]:
+    """A /plan scene of the table from `fraction` of its duration on, and the ego's true future."""
+    grid = to_grid(read_table(table, THOR_FPS, "demo"))
+    positions, present = grid.positions, grid.present  # (T, A, 2), (T, A)
+    start = max(OBS_STEPS - 1, int(fraction * grid.num_steps))
+    for now in range(start, grid.num_steps - PRED_STEPS):
+        past = slice(now - OBS_STEPS + 1, now + 1)
+        future = slice(now + 1, now + 1 + PRED_STEPS)
+        egos = np.flatnonzero(present[past].all(0) & present[future].all(0))
+        if not len(egos):
+            continue
+        ego = int(egos[0])
+        neighbors = [
+            {
+                "history": [
+                    _point(positions, present, s, agent) for s in range(past.start, past.stop)
+                ]
+            }
+            for agent in np.flatnonzero(present[now]).tolist()
+            if agent != ego
+        ]
+        scene = {"ego_history": positions[past, ego].tolist(), "neighbors": neighbors}
+        return scene, positions[future, ego].tolist()
+    raise RuntimeError("no complete 8 + 12 step window in the table after that point")
+
+
+def _point(positions: np.ndarray, present: np.ndarray, step: int, agent: int) -> list[float] | None:
+    return positions[step, agent].tolist() if present[step, agent] else None
+
+
+def _check(response: httpx.Response) -> dict[str, Any]:
+    if response.is_error:
+        try:
+            detail = response.json().get("detail", response.text)
+        except ValueError:
+            detail = response.text
+        raise SystemExit(f"{response.request.method} {response.request.url.path}: {detail}")
+    body: dict[str, Any] = response.json()
+    return body
+
+
+def _default_token(data_dir: Path) -> str:
+    path = data_dir / "admin-token"
+    if not path.is_file():
+        raise SystemExit(f"no --token given and no {path}; start the service with `make run`")
+    return path.read_text().strip()
+
+
+def run_demo(url: str, token: str, epochs: int = 5) -> str:
+    """The walk-through; returns the merged model's id."""
+    http = httpx.Client(base_url=url, headers={"Authorization": f"Bearer {token}"}, timeout=60)
+    pool = _check(http.get("/admin/pool", params={"limit": 200}))["items"]
+    members = [c for c in pool if c["selection"] not in ("init", "merged")]
+    if not members:
+        raise SystemExit("the pool is empty: register checkpoints first (`make run` does)")
+    architecture = members[0]["architecture"]
+    domains = sorted({c["domain"] for c in members if c["architecture"] == architecture})
+    print(f"1. pool: {len(members)} '{architecture}' checkpoints from {', '.join(domains)}")
+
+    table = thor_table()
+    print(f"2. uploading a target recording: THÖR {THOR_RUN.name}, {len(table)} bytes of CSV")
+    dataset = _check(
+        http.post(
+            "/datasets",
+            files={"file": ("thor1.csv", table)},
+            data={"name": "thor1-demo", "fps": str(THOR_FPS)},
+        )
+    )
+    print(f"   dataset {dataset['id']}: samples per split {dataset['splits']}")
+
+    request = {
+        "architecture": architecture,
+        "target_dataset_id": dataset["id"],
+        "pool_filter": {"domains": domains},
+        "method": "immp",
+        "granularity": "module",
+        "epochs": epochs,
+        "seed": 0,
+    }
+    print(f"3. POST /merge-jobs {json.dumps(request)}")
+    accepted = http.post("/merge-jobs", json=request)
+    job = _check(accepted)
+    location = accepted.headers["location"]
+    while job["status"] not in TERMINAL:
+        time.sleep(0.5)
+        job = _check(http.get(location))
+        loss = "" if job.get("current_loss") is None else f"  loss {job['current_loss']:.4f}"
+        print(f"\r   {job['status']:9s} {100 * job['progress']:5.1f}%{loss}   ", end="", flush=True)
+    print()
+    if job["status"] != "succeeded":
+        raise SystemExit(f"   job {job['id']} {job['status']}: {job['error']}")
+
+    model = _check(http.get(f"/models/{job['model_id']}"))
+    labels = {m["checkpoint_id"]: m["label"] for m in model["lineage"]["members"]}
+    print(f"4. model {model['id']}: learned merge weights per checkpoint and module group")
+    groups = sorted({g for weights in (model["weights"] or {}).values() for g in weights})
+    print("   " + " " * 28 + "".join(f"{g:>8s}" for g in groups))
+    for checkpoint_id, weights in (model["weights"] or {}).items():
+        print(f"   {labels[checkpoint_id]:28s}" + "".join(f"{weights[g]:8.3f}" for g in groups))
+    metrics = model["metrics"]
+    best = metrics["best_single"]
+    print(f"   target test ({metrics['samples']} samples):  ADE    FDE    MR     CR")
+    for name, values in (
+        ("merged", metrics["merged"]),
+        (f"best single ({best['label']})", best["metrics"]),
+    ):
+        print(
+            f"   {name:34s}{values['ade']:.3f}  {values['fde']:.3f}  {values['mr']:.3f}  "
+            f"{values['cr']:.4f}"
+        )
+
+    scene, truth = scene_at(table, 0.85)
+    plan = _check(http.post("/plan", json={"model_id": model["id"], "scenes": [scene]}))["plans"][0]
+    error = float(np.mean(np.hypot(*(np.asarray(plan) - np.asarray(truth)).T)))
+    print(
+        f"5. POST /plan: ego at {scene['ego_history'][-1]} with {len(scene['neighbors'])} "
+        f"neighbours -> 12 points (world frame), first {plan[0]}, last {plan[-1]}; "
+        f"ADE against what the person really did: {error:.2f} m"
+    )
+    return str(model["id"])
+
+
+def demo(args: argparse.Namespace) -> int:
+    token = args.token or _default_token(args.data_dir)
+    run_demo(args.url, token, epochs=args.epochs)
+    return 0

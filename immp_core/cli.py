@@ -10,7 +10,7 @@ from importlib.metadata import entry_points
 
 from immp_core.errors import ImmpError
 
-CORE_VERBS = ("data", "pretrain", "merge", "experiment")
+CORE_VERBS = ("data", "pretrain", "pool", "merge", "experiment")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,58 @@
+"""The Table 1 writer: mean and std over seeds, files in the layout, the weight heatmap."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+
+from immp_core.experiment.budget import Budget
+from immp_core.experiment.plots import plot_weight_heatmap
+from immp_core.experiment.report import summarise, write_reports
+from immp_core.experiment.runner import ExperimentResult, MethodRun
+
+
+def _result() -> ExperimentResult:
+    result = ExperimentResult(
+        "thor", "gametheoretic", [0, 1], ["crowdnav"], ["crowdnav:best_ade:3"], Budget()
+    )
+    for seed, ade in ((0, 0.5), (1, 0.7)):
+        metrics = {"ade": ade, "fde": 2 * ade, "cr": 0.01, "mr": 0.5, "jerk": 0.1}
+        result.runs.append(MethodRun("immp", "IMMP", seed, metrics, 1, 10.0))
+        result.runs.append(
+            MethodRun("ensemble_avg", "Ensemble-AVG", seed, {**metrics, "ade": 0.9}, 6, 4.0)
+        )
+    return result
+
+
+def test_summary_is_mean_and_sample_std_over_seeds() -> None:
+    rows = {row["method"]: row for row in summarise(_result())}
+    assert rows["immp"]["ade"] == pytest.approx(0.6)
+    assert rows["immp"]["ade_std"] == pytest.approx(0.1414213, rel=1e-5)
+    assert rows["immp"]["fde"] == pytest.approx(1.2)
+    assert rows["ensemble_avg"]["ade_std"] == 0.0
+    assert rows["ensemble_avg"]["cost"] == 6
+
+
+def test_reports_are_written_in_table_layout(tmp_path: Path) -> None:
+    write_reports(_result(), tmp_path, command="immp experiment --target thor", wall_seconds=60)
+    table = (tmp_path / "results.md").read_text()
+    assert "| Method | ADE ↓ | Col. Rate ↓ | FDE ↓ | Miss Rate ↓ | Jerk ↓ | Cost |" in table
+    assert "| IMMP | **0.6000 ± 0.1414** |" in table
+    assert "x6" in table
+    payload = json.loads((tmp_path / "results.json").read_text())
+    assert len(payload["runs"]) == 4 and payload["command"].startswith("immp experiment")
+    with (tmp_path / "results.csv").open() as handle:
+        assert [row["method"] for row in csv.DictReader(handle)] == ["immp", "ensemble_avg"]
+
+
+def test_weight_heatmap_is_a_png(tmp_path: Path) -> None:
+    weights = {
+        "crowdnav:best_ade": {"ego": 0.2, "surr": -0.1, "inter": 0.3, "else": 0.05},
+        "thor:epoch:4": {"ego": 0.1, "surr": 0.4, "inter": 0.0, "else": 0.2},
+    }
+    out = tmp_path / "w.png"
+    plot_weight_heatmap(weights, out, "test")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

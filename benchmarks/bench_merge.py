@@ -5,16 +5,16 @@ step trains the planner stage (as pre-merging does); the merge step rebuilds eve
 parameter from the stacked task vectors (one product per module group), runs the loss
 through `functional_call` and updates the merge weights. A naive per-tensor loop over
 checkpoints (how merging libraries often do it) is timed alongside. Steps of the kinds
-are interleaved and the medians compared, so background load hits all of them alike.
+are interleaved and the fastest of each compared: on a shared machine the minimum is the
+least disturbed estimate of a step's own cost, and interleaving spreads slow phases evenly.
 
 Targets (2 CPU cores): at most 1.2x at |P| = 32 and at most 2x at |P| = 128.
-Usage: python benchmarks/bench_merge.py [--domain thor] [--batch-size 128] [--repeats 15]
+Usage: python benchmarks/bench_merge.py [--domain thor] [--batch-size 128] [--repeats 30]
 """
 
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 from collections.abc import Callable
 
@@ -108,7 +108,7 @@ def _merge_steps(
     return stacked, naive, block_bytes
 
 
-def _median_seconds(steps: list[Callable[[], None]], repeats: int) -> list[float]:
+def _fastest_seconds(steps: list[Callable[[], None]], repeats: int) -> list[float]:
     for step in steps:  # warm-up: allocator, autograd graph caches
         step()
         step()
@@ -118,14 +118,14 @@ def _median_seconds(steps: list[Callable[[], None]], repeats: int) -> list[float
             start = time.perf_counter()
             step()
             times[i].append(time.perf_counter() - start)
-    return [statistics.median(t) for t in times]
+    return [min(t) for t in times]
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--domain", default="thor")
     parser.add_argument("--batch-size", type=int, default=128)
-    parser.add_argument("--repeats", type=int, default=15)
+    parser.add_argument("--repeats", type=int, default=30)
     args = parser.parse_args()
 
     samples = load_split(args.domain, "train")
@@ -135,7 +135,7 @@ def main() -> None:
     print(
         f"gametheoretic (default config, {scalars} scalars), {args.domain} batch of "
         f"{len(batch)} with {batch.neighbor_past.shape[1]} neighbour slots, "
-        f"{torch.get_num_threads()} threads, median of {args.repeats} interleaved steps"
+        f"{torch.get_num_threads()} threads, fastest of {args.repeats} interleaved steps"
     )
     print(
         f"{'|P|':>5} {'ordinary ms':>12} {'stacked ms':>11} {'ratio':>6} "
@@ -145,7 +145,7 @@ def main() -> None:
         members = _pool(theta0, size)
         stacked, naive, block_bytes = _merge_steps(theta0, members, batch, samples)
         ordinary = _ordinary_step(theta0, batch)
-        plain, fast, loop = _median_seconds([ordinary, stacked, naive], args.repeats)
+        plain, fast, loop = _fastest_seconds([ordinary, stacked, naive], args.repeats)
         print(
             f"{size:>5} {plain * 1e3:>12.1f} {fast * 1e3:>11.1f} {fast / plain:>6.2f} "
             f"{loop * 1e3:>9.1f} {loop / plain:>6.2f} {block_bytes / 2**20:>16.1f}"

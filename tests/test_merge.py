@@ -335,6 +335,8 @@ def test_registry_declares_methods_and_checks_parameters(theta0, pool, splits: S
         run_merge("average", theta0, pool, *splits, {"granularity": "module"})
     with pytest.raises(InvalidParameterError, match="granularity"):
         run_merge("immp", theta0, pool, *splits, {"granularity": "layer"})
+    with pytest.raises(InvalidParameterError, match="train split"):
+        run_merge("immp", theta0, pool, splits[0].subset(np.arange(0)), splits[1])
     with pytest.raises(InvalidParameterError, match="'k'"):
         run_merge("ties", theta0, pool, *splits, {"k": 1.5})
 

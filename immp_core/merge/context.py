@@ -44,6 +44,10 @@ class Progress:
         if self.callback is not None:
             self.callback(self.done / self.total, None if loss is None else float(loss))
 
+    def skip_to(self, done: int) -> None:
+        """Count work that will not run (epochs saved by early stopping) as done."""
+        self.done = min(self.total, max(self.done, done))
+
     def finish(self, loss: float | None) -> None:
         self.done = self.total
         if self.callback is not None:

@@ -17,6 +17,7 @@ from typing import Any
 
 import torch
 
+from immp_core.errors import InvalidParameterError
 from immp_core.merge.context import MergeContext, MethodOutput
 from immp_core.merge.finetune import PLATEAU_FACTOR, PLATEAU_PATIENCE, finetune
 from immp_core.merge.registry import MergeMethod, MethodParameter, register
@@ -54,6 +55,8 @@ class LearnedMerge(MergeMethod):
     )
 
     def run(self, context: MergeContext, params: dict[str, Any]) -> MethodOutput:
+        if len(context.train) == 0 and params["epochs"] + params["finetune_epochs"] > 0:
+            raise InvalidParameterError("the target train split has no samples to learn from")
         vectors = context.task_vectors(params["granularity"])
         pool_size = context.pool_size
         weights = torch.full(
@@ -116,7 +119,7 @@ class LearnedMerge(MergeMethod):
                 if stale >= params["patience"]:
                     break
         # Early stopping skips the rest of the merge epochs; fine-tuning starts after them.
-        context.progress.done = params["epochs"] * steps
+        context.progress.skip_to(params["epochs"] * steps)
 
         parameters = vectors.merge(best_weights)
         selected: dict[str, Any] = {"best_epoch": best_epoch, "val_loss": best_loss}

@@ -46,7 +46,6 @@ def run_merge(
     resolved = plugin.resolve(params)
     theta0_sha = check_compatible(theta0, members)
     device = torch.device(device)
-    torch.manual_seed(resolved["seed"])
     context = MergeContext(
         theta0=theta0,
         members=list(members),
@@ -60,7 +59,10 @@ def run_merge(
         max_neighbors=resolved["max_neighbors"],
         seed=resolved["seed"],
     )
-    output = plugin.run(context, resolved)
+    # Seeded for backbones that draw from torch's RNG (dropout); the caller's RNG is restored.
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(resolved["seed"])
+        output = plugin.run(context, resolved)
     state = context.full_state(output.parameters)
     context.progress.finish(
         output.selected.get("finetune_val_loss", output.selected.get("val_loss"))

@@ -49,6 +49,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         parser.add_argument(
             f"--{name.replace('_', '-')}", type=int, default=getattr(defaults, name)
         )
+    parser.add_argument("--merge-lr", type=float, default=defaults.merge_lr)
     parser.add_argument("--device", default=None)
     parser.set_defaults(handler=experiment)
 

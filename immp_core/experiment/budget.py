@@ -17,9 +17,13 @@ class Budget:
     max_source_samples: int = 3000  # seeded subset of each source's train split
     target_epochs: int = 30  # target-only training (best epoch on target val kept)
     dg_max_samples: int = 6000  # domain generalisation: all sources' train, capped
-    merge_epochs: int = 20  # learned-merge weight epochs (early stopping on target val)
+    merge_epochs: int = 40  # learned-merge weight epochs (early stopping on target val)
+    # Our targets give 10-30 steps per epoch; at the paper's 1e-3 the weights moved only
+    # 0.01-0.03 in 5 epochs on THÖR (measured), so the merge weights learn at 1e-2 (the
+    # rate the paper uses for DTPP).
+    merge_lr: float = 1e-2
     finetune_epochs: int = 15  # IMMP + fine-tune and domain adaptation
-    patience: int = 5
+    patience: int = 6
     batch_size: int = 128
     pool: str = "all_metrics_epochs"  # which checkpoints of the pool the merges use
 

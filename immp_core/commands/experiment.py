@@ -50,6 +50,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             f"--{name.replace('_', '-')}", type=int, default=getattr(defaults, name)
         )
     parser.add_argument("--merge-lr", type=float, default=defaults.merge_lr)
+    parser.add_argument("--finetune-lr", type=float, default=defaults.finetune_lr)
     parser.add_argument("--device", default=None)
     parser.set_defaults(handler=experiment)
 

@@ -23,6 +23,7 @@ class Budget:
     # rate the paper uses for DTPP).
     merge_lr: float = 1e-2
     finetune_epochs: int = 15  # IMMP + fine-tune and domain adaptation
+    finetune_lr: float = 1e-3
     patience: int = 6
     batch_size: int = 128
     pool: str = "all_metrics_epochs"  # which checkpoints of the pool the merges use

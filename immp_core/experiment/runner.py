@@ -25,7 +25,6 @@ from immp_core.experiment import training_baselines
 from immp_core.experiment.budget import Budget
 from immp_core.merge import run_merge
 from immp_core.merge.ensemble import ensemble_avg, ensemble_wta
-from immp_core.merge.finetune import finetune
 from immp_core.models.base import Planner
 from immp_core.pool import Pool, load_pool, read_manifest
 from immp_core.pretrain import pretrain_domain
@@ -190,7 +189,7 @@ def _run_seed(
     )
     record("domain_generalization", "Domain Generalization", seed, generalized, 1, started)
     started = now()
-    adapted = training_baselines.domain_adaptation(
+    adapted = training_baselines.finetuned_on_target(
         generalized, train, val, seed=seed, budget=budget, device=device
     )
     record("domain_adaptation", "Domain Adaptation", seed, adapted, 1, started)
@@ -247,16 +246,8 @@ def _run_seed(
         if granularity != "module":
             continue
         started = now()
-        finetune(
-            model,
-            train,
-            val,
-            epochs=budget.finetune_epochs,
-            lr=1e-3,
-            patience=budget.patience,
-            batch_size=budget.batch_size,
-            seed=seed,
-            device=device,
+        model = training_baselines.finetuned_on_target(
+            model, train, val, seed=seed, budget=budget, device=device
         )
         record("immp_finetune", "IMMP + Finetune", seed, model, 1, started)
 

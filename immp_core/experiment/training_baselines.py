@@ -111,8 +111,8 @@ def domain_generalization(
     )
 
 
-def domain_adaptation(
-    generalized: Planner,
+def finetuned_on_target(
+    start: Planner,
     train: SampleSet,
     val: SampleSet,
     *,
@@ -120,14 +120,15 @@ def domain_adaptation(
     budget: Budget,
     device: torch.device,
 ) -> Planner:
-    adapted = type(generalized)(generalized.config)
-    adapted.load_state_dict(generalized.state_dict())
+    """A copy of `start` fine-tuned on the target (Domain Adaptation, IMMP + Finetune)."""
+    adapted = type(start)(start.config)
+    adapted.load_state_dict(start.state_dict())
     finetune(
         adapted,
         train,
         val,
         epochs=budget.finetune_epochs,
-        lr=1e-3,
+        lr=budget.finetune_lr,
         patience=budget.patience,
         batch_size=budget.batch_size,
         seed=seed,

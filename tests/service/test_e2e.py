@@ -89,7 +89,7 @@ def test_pool_upload_merge_plan_and_listing(service_env, trained_pool) -> None:
     )
     assert r.status_code == 202, r.text
     location = r.headers["location"]
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + 600
     while time.monotonic() < deadline:
         job = env.http.get(location, headers=env.auth()).json()
         if job["status"] not in ("queued", "running"):

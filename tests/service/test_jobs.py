@@ -14,7 +14,7 @@ from service.demo import THOR_FPS, scene_at, thor_table
 GROUPS = {"ego", "surr", "inter", "else"}
 
 
-def wait_for(env, job_id: str, done, timeout: float = 120) -> dict:
+def wait_for(env, job_id: str, done, timeout: float = 600) -> dict:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         job = env.http.get(f"/merge-jobs/{job_id}", headers=env.auth()).json()

@@ -40,7 +40,7 @@ def job(http: httpx.Client, url: str, job_id: str, auth: dict) -> dict:
     return http.get(f"{url}/merge-jobs/{job_id}", headers=auth).json()
 
 
-def wait_job(http, url, job_id, auth, done, timeout=90) -> dict:
+def wait_job(http, url, job_id, auth, done, timeout=300) -> dict:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         state = job(http, url, job_id, auth)

@@ -261,7 +261,10 @@ class TinyModels:
             meta = CheckpointMeta(
                 TINY_COMPONENT, domain, selection, epoch, metrics, self.theta0_sha256
             )
-            self._members[key] = Checkpoint(TINY_ARCHITECTURE, dict(TINY_CONFIG), meta, state)
+            # The full config of theta_0: the core merges members of one config only.
+            self._members[key] = Checkpoint(
+                TINY_ARCHITECTURE, dict(self.theta0.config), meta, state
+            )
         return self._members[key]
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 
@@ -28,20 +27,15 @@ def finished(job: dict) -> bool:
     return job["status"] in ("succeeded", "failed", "cancelled")
 
 
-def member(tiny_models, *args) -> Checkpoint:
-    """A conftest member with theta_0's full config (the core merges equal configs only)."""
-    return dataclasses.replace(tiny_models.member(*args), config=tiny_models.theta0.config)
-
-
 @pytest.fixture(scope="module")
 def pool(module_service_env, tiny_models, upload_parts) -> dict[str, str]:
     env = module_service_env
     ids = {}
     for name, ckpt in (
         ("init", tiny_models.theta0),
-        ("eth", member(tiny_models, "eth", "best_ade")),
-        ("hotel", member(tiny_models, "hotel", "best_fde")),
-        ("zara1", member(tiny_models, "zara1", "epoch", 5)),
+        ("eth", tiny_models.member("eth", "best_ade")),
+        ("hotel", tiny_models.member("hotel", "best_fde")),
+        ("zara1", tiny_models.member("zara1", "epoch", 5)),
     ):
         r = env.http.post("/checkpoints", headers=env.auth(), **upload_parts(ckpt))
         assert r.status_code == 201, r.text
@@ -108,7 +102,7 @@ def test_theta0_and_duplicates_are_not_members(module_service_env, pool) -> None
 def test_mixed_theta0_is_refused(module_service_env, pool, upload_parts) -> None:
     import torch
 
-    from immp_core.checkpoints import SHARED_DOMAIN, Checkpoint, CheckpointMeta, state_sha256
+    from immp_core.checkpoints import SHARED_DOMAIN, CheckpointMeta, state_sha256
     from immp_core.models.registry import build
 
     env = module_service_env

@@ -7,7 +7,6 @@ re-run (first crash) or failed with the reason (second crash of the same job).
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import sqlite3
 import threading
 import time
@@ -59,10 +58,7 @@ def test_kill_during_job_and_upload(tmp_path, spawn_server, tiny_models, upload_
 
     server = spawn_server(data_dir)
     ids = []
-    members = [
-        dataclasses.replace(tiny_models.member(d), config=tiny_models.theta0.config)
-        for d in ("eth", "hotel")
-    ]
+    members = [tiny_models.member(d) for d in ("eth", "hotel")]
     for ckpt in (tiny_models.theta0, *members):
         r = http.post(f"{server.url}/checkpoints", headers=auth, **upload_parts(ckpt))
         assert r.status_code == 201, r.text

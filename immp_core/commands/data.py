@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from tqdm import tqdm
@@ -26,21 +27,31 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     plot.set_defaults(handler=plot_domain)
 
 
-def domain_summary() -> list[dict[str, object]]:
+@dataclass(frozen=True)
+class DomainSummary:
+    domain: str
+    kind: str
+    splits: dict[str, int]  # samples per split
+    mean_neighbors: dict[str, float]
+    sources: list[str]  # for targets: the domains that may serve as their sources
+
+
+def domain_summary() -> list[DomainSummary]:
     rows = []
     for name in tqdm(domain_names(), desc="domains", unit="domain", leave=False):
         splits = load_domain(name)
+        kind = get_domain(name).kind
         rows.append(
-            {
-                "domain": name,
-                "kind": get_domain(name).kind,
-                "splits": {split: len(samples) for split, samples in splits.items()},
-                "mean_neighbors": {
+            DomainSummary(
+                domain=name,
+                kind=kind,
+                splits={split: len(samples) for split, samples in splits.items()},
+                mean_neighbors={
                     split: round(float(samples.neighbor_counts.mean()), 2) if len(samples) else 0.0
                     for split, samples in splits.items()
                 },
-                "sources": sources_for(name) if get_domain(name).kind != "source" else [],
-            }
+                sources=sources_for(name) if kind != "source" else [],
+            )
         )
     return rows
 
@@ -48,17 +59,14 @@ def domain_summary() -> list[dict[str, object]]:
 def list_domains(args: argparse.Namespace) -> int:
     rows = domain_summary()
     if args.json:
-        print(json.dumps(rows, indent=1))
+        print(json.dumps([asdict(row) for row in rows], indent=1))
         return 0
     print(f"{'domain':<18} {'kind':<9} {'train':>7} {'val':>7} {'test':>7} {'nbrs':>6}")
     for row in rows:
-        counts = row["splits"]
-        assert isinstance(counts, dict)
-        neighbours = row["mean_neighbors"]
-        assert isinstance(neighbours, dict)
+        counts = row.splits
         print(
-            f"{row['domain']:<18} {row['kind']:<9} {counts['train']:>7} {counts['val']:>7} "
-            f"{counts['test']:>7} {neighbours['train']:>6}"
+            f"{row.domain:<18} {row.kind:<9} {counts['train']:>7} {counts['val']:>7} "
+            f"{counts['test']:>7} {row.mean_neighbors['train']:>6}"
         )
     return 0
 

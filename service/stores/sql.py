@@ -10,7 +10,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from datetime import datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from sqlalchemy import ColumnElement, Engine, create_engine, event, func, select, tuple_
 from sqlalchemy.engine import make_url
@@ -95,6 +95,26 @@ def _decode_cursor(cursor: str, sort: str) -> tuple[Any, str]:
     return value, row_id
 
 
+# What a missing row of each table is called, and the stable code of its NotFoundError.
+_MISSING = {
+    CheckpointRow: ("checkpoint", "checkpoint_not_found"),
+    DatasetRow: ("dataset", "dataset_not_found"),
+    MergeJobRow: ("merge job", "job_not_found"),
+    ModelRow: ("model", "model_not_found"),
+    TokenRow: ("token", "not_found"),
+}
+_Row = TypeVar("_Row", CheckpointRow, DatasetRow, MergeJobRow, ModelRow, TokenRow)
+
+
+def _existing(session: Session, row_class: type[_Row], row_id: str, *, lock: bool = False) -> _Row:
+    """The row with `row_id`, or the table's NotFoundError."""
+    row = session.get(row_class, row_id, with_for_update=lock)
+    if row is None:
+        noun, code = _MISSING[row_class]
+        raise NotFoundError(f"no {noun} with id '{row_id}'", code=code)
+    return row
+
+
 def _checkpoint_record(row: CheckpointRow) -> CheckpointRecord:
     return CheckpointRecord.model_validate(row, from_attributes=True)
 
@@ -146,11 +166,7 @@ class SqlMetadataStore(MetadataStore):
 
     def get_checkpoint(self, checkpoint_id: str) -> CheckpointRecord:
         with self._session() as session:
-            row = session.get(CheckpointRow, checkpoint_id)
-            if row is None:
-                raise NotFoundError(
-                    f"no checkpoint with id '{checkpoint_id}'", code="checkpoint_not_found"
-                )
+            row = _existing(session, CheckpointRow, checkpoint_id)
             return _checkpoint_record(row)
 
     def find_checkpoint(self, sha256: str) -> CheckpointRecord | None:
@@ -205,11 +221,7 @@ class SqlMetadataStore(MetadataStore):
 
     def delete_checkpoint(self, checkpoint_id: str) -> CheckpointRecord:
         with self._session() as session:
-            row = session.get(CheckpointRow, checkpoint_id)
-            if row is None:
-                raise NotFoundError(
-                    f"no checkpoint with id '{checkpoint_id}'", code="checkpoint_not_found"
-                )
+            row = _existing(session, CheckpointRow, checkpoint_id)
             if row.selection == "init":
                 dependants = session.scalar(
                     select(func.count())
@@ -246,9 +258,7 @@ class SqlMetadataStore(MetadataStore):
 
     def get_dataset(self, dataset_id: str) -> DatasetRecord:
         with self._session() as session:
-            row = session.get(DatasetRow, dataset_id)
-            if row is None:
-                raise NotFoundError(f"no dataset with id '{dataset_id}'", code="dataset_not_found")
+            row = _existing(session, DatasetRow, dataset_id)
             return DatasetRecord.model_validate(row, from_attributes=True)
 
     # merge jobs and merged models
@@ -268,9 +278,7 @@ class SqlMetadataStore(MetadataStore):
 
     def get_job(self, job_id: str) -> MergeJobRecord:
         with self._session() as session:
-            row = session.get(MergeJobRow, job_id)
-            if row is None:
-                raise NotFoundError(f"no merge job with id '{job_id}'", code="job_not_found")
+            row = _existing(session, MergeJobRow, job_id)
             return _job_record(row)
 
     def update_job(self, job_id: str, **changes: Any) -> MergeJobRecord:
@@ -278,9 +286,7 @@ class SqlMetadataStore(MetadataStore):
         if unknown:
             raise ValueError(f"not merge job fields: {sorted(unknown)}")
         with self._session() as session:
-            row = session.get(MergeJobRow, job_id, with_for_update=True)
-            if row is None:
-                raise NotFoundError(f"no merge job with id '{job_id}'", code="job_not_found")
+            row = _existing(session, MergeJobRow, job_id, lock=True)
             for name, value in changes.items():
                 setattr(row, name, value.value if isinstance(value, JobStatus) else value)
             session.flush()
@@ -314,9 +320,7 @@ class SqlMetadataStore(MetadataStore):
 
     def get_model(self, model_id: str) -> ModelRecord:
         with self._session() as session:
-            row = session.get(ModelRow, model_id)
-            if row is None:
-                raise NotFoundError(f"no model with id '{model_id}'", code="model_not_found")
+            row = _existing(session, ModelRow, model_id)
             return ModelRecord.model_validate(row, from_attributes=True)
 
     # tokens
@@ -342,9 +346,7 @@ class SqlMetadataStore(MetadataStore):
 
     def revoke_token(self, token_id: str) -> TokenRecord:
         with self._session() as session:
-            row = session.get(TokenRow, token_id)
-            if row is None:
-                raise NotFoundError(f"no token with id '{token_id}'", code="not_found")
+            row = _existing(session, TokenRow, token_id)
             row.revoked = True
             session.flush()
             return TokenRecord.model_validate(row, from_attributes=True)

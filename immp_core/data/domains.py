@@ -188,6 +188,17 @@ def _cache_key(domain: Domain) -> str:
 
 def load_domain(name: str, *, use_cache: bool = True) -> dict[str, SampleSet]:
     """All splits of a domain, from the on-disk cache when its raw files are unchanged."""
+    return _load(name, SPLITS, use_cache=use_cache)
+
+
+def load_split(name: str, split: str) -> SampleSet:
+    """One split; from the cache only that split's arrays are read."""
+    if split not in SPLITS:
+        raise UnknownNameError(f"unknown split '{split}' (known: {', '.join(SPLITS)})")
+    return _load(name, (split,))[split]
+
+
+def _load(name: str, wanted: Sequence[str], *, use_cache: bool = True) -> dict[str, SampleSet]:
     domain = get_domain(name)
     path = cache_root() / "samples" / f"{name}-{_cache_key(domain)}.npz"
     if use_cache and path.exists():
@@ -200,7 +211,7 @@ def load_domain(name: str, *, use_cache: bool = True) -> dict[str, SampleSet]:
                         if k.startswith(split + "/")
                     }
                 )
-                for split in SPLITS
+                for split in wanted
             }
     splits = _build(domain)
     if use_cache:
@@ -218,10 +229,4 @@ def load_domain(name: str, *, use_cache: bool = True) -> dict[str, SampleSet]:
         with os.fdopen(handle, "wb") as stream:
             np.savez(stream, **arrays)  # type: ignore[arg-type]  # numpy's stub types **kwds too narrowly
         Path(temporary).replace(path)
-    return splits
-
-
-def load_split(name: str, split: str) -> SampleSet:
-    if split not in SPLITS:
-        raise UnknownNameError(f"unknown split '{split}' (known: {', '.join(SPLITS)})")
-    return load_domain(name)[split]
+    return {split: splits[split] for split in wanted}

@@ -1,4 +1,4 @@
-"""Training objectives shared by the backbones: masked MSE and the CHOMP collision cost."""
+"""Training objectives shared by the backbones: imitation terms and the CHOMP collision cost."""
 
 from __future__ import annotations
 
@@ -21,6 +21,40 @@ def masked_mse(prediction: torch.Tensor, target: torch.Tensor, mask: torch.Tenso
     squared = (prediction - target).square() * weight
     count = weight.sum() * prediction.shape[-1]
     return squared.sum() / count.clamp_min(1.0)
+
+
+def masked_displacement(
+    prediction: torch.Tensor, target: torch.Tensor, mask: torch.Tensor
+) -> torch.Tensor:
+    """Mean Euclidean distance between `prediction` and `target` over the points in `mask`.
+
+    The training form of ADE: a planner trained on it aims at the conditional median of
+    the future (what ADE rewards), where MSE aims at the mean and lets a few far-off
+    futures pull every plan. Shapes as in `masked_mse`; nothing valid gives 0.
+    """
+    squared = (prediction - target).square().sum(-1).clamp_min(_MIN_SQUARED_DISTANCE)
+    weight = mask.to(prediction.dtype)
+    return (squared.sqrt() * weight).sum() / weight.sum().clamp_min(1.0)
+
+
+# The imitation terms a backbone config may name (`imitation_loss`).
+IMITATION_LOSSES = {"displacement": masked_displacement, "mse": masked_mse}
+
+
+def imitation_loss(
+    name: str, prediction: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None
+) -> torch.Tensor:
+    """The imitation term `name` of `IMITATION_LOSSES`; no mask means every point counts."""
+    if mask is None:
+        mask = torch.ones(prediction.shape[:-1], dtype=torch.bool, device=prediction.device)
+    return IMITATION_LOSSES[name](prediction, target, mask)
+
+
+def check_imitation_loss(name: str) -> None:
+    """Refuse an unknown `imitation_loss` config value, naming the known ones."""
+    if name not in IMITATION_LOSSES:
+        known = ", ".join(IMITATION_LOSSES)
+        raise ValueError(f"imitation_loss must be one of {known}, not {name!r}")
 
 
 def chomp_collision_cost(

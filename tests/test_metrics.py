@@ -14,7 +14,7 @@ from immp_core.data.samples import build_samples
 from immp_core.data.tracks import GridTracks
 from immp_core.errors import ImmpError
 from immp_core.evaluate import evaluate
-from immp_core.losses import chomp_collision_cost, masked_mse
+from immp_core.losses import chomp_collision_cost, imitation_loss, masked_displacement, masked_mse
 from immp_core.metrics import MetricAccumulator, plan_metrics
 
 
@@ -158,6 +158,25 @@ def test_masked_mse_by_hand():
     assert float(masked_mse(prediction, target, both)) == pytest.approx((1 + 4) / 4)
     assert float(masked_mse(prediction, target, torch.tensor([True, False]))) == 0.0
     assert float(masked_mse(prediction, target, torch.tensor([False, False]))) == 0.0
+
+
+def test_masked_displacement_by_hand():
+    prediction = torch.tensor([[0.0, 0.0], [3.0, 4.0], [9.0, 9.0]])
+    target = torch.zeros(3, 2)
+    assert float(masked_displacement(prediction, target, torch.tensor([True, True, False]))) == (
+        pytest.approx((0 + 5) / 2)
+    )
+    assert float(masked_displacement(prediction, target, torch.zeros(3, dtype=torch.bool))) == 0.0
+    # No mask: every point counts; equal to ADE on a plan.
+    assert float(imitation_loss("displacement", prediction, target)) == pytest.approx(
+        (0 + 5 + 9 * math.sqrt(2)) / 3
+    )
+
+
+def test_masked_displacement_gradient_is_finite_at_zero_error():
+    prediction = torch.zeros(2, 2, requires_grad=True)
+    masked_displacement(prediction, torch.zeros(2, 2), torch.ones(2, dtype=torch.bool)).backward()
+    assert prediction.grad is not None and torch.isfinite(prediction.grad).all()
 
 
 def straight_line_tracks() -> GridTracks:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 from pathlib import Path
 
@@ -78,6 +79,20 @@ def test_registry_knows_both_backbones():
     assert {"gametheoretic", "dipp"} <= set(architectures())
     with pytest.raises(UnknownNameError):
         build("no-such-planner")
+
+
+@pytest.mark.parametrize("name", ["gametheoretic", "dipp"])
+def test_imitation_loss_is_a_checked_config_choice(name: str, batch: Batch):
+    stage = build(name).stages[-1]
+    losses = {}
+    for choice in ("displacement", "mse"):
+        torch.manual_seed(0)
+        with torch.no_grad():
+            losses[choice] = float(build(name, {"imitation_loss": choice}).loss(batch, stage))
+    assert all(math.isfinite(value) for value in losses.values())
+    assert losses["displacement"] != pytest.approx(losses["mse"])
+    with pytest.raises(UnknownNameError, match="imitation_loss must be one of"):
+        build(name, {"imitation_loss": "huber"})
 
 
 @pytest.mark.parametrize("name", ["gametheoretic", "dipp"])

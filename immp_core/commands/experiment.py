@@ -13,6 +13,7 @@ from immp_core.experiment.budget import GRANULARITIES, POOL_COMPOSITIONS, Budget
 from immp_core.experiment.plots import plot_sample_plans, plot_weight_heatmap
 from immp_core.experiment.report import write_reports
 from immp_core.experiment.runner import run_experiment
+from immp_core.losses import IMITATION_LOSSES
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -51,6 +52,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         )
     parser.add_argument("--merge-lr", type=float, default=defaults.merge_lr)
     parser.add_argument("--finetune-lr", type=float, default=defaults.finetune_lr)
+    parser.add_argument(
+        "--imitation-loss",
+        choices=sorted(IMITATION_LOSSES),
+        default="displacement",
+        help="the backbone's imitation term (ablation: 'mse' is the reference's)",
+    )
     parser.add_argument("--device", default=None)
     parser.set_defaults(handler=experiment)
 
@@ -67,6 +74,8 @@ def experiment(args: argparse.Namespace) -> int:
         finetune_epochs=args.finetune_epochs,
         patience=args.patience,
         batch_size=args.batch_size,
+        merge_lr=args.merge_lr,
+        finetune_lr=args.finetune_lr,
         pool=args.pool,
     )
     if args.seeds < 1:
@@ -80,6 +89,7 @@ def experiment(args: argparse.Namespace) -> int:
         args.pool_dir or args.out / "pool",
         budget=budget,
         granularities=granularities,
+        config={"imitation_loss": args.imitation_loss},
         device=args.device,
     )
     command = "immp " + shlex.join(sys.argv[1:])

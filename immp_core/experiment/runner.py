@@ -26,8 +26,8 @@ from immp_core.experiment.budget import Budget
 from immp_core.merge import run_merge
 from immp_core.merge.ensemble import ensemble_avg, ensemble_wta
 from immp_core.models.base import Planner
-from immp_core.pool import Pool, load_pool, read_manifest
-from immp_core.pretrain import pretrain_domain
+from immp_core.pool import Pool, load_pool, read_manifest, write_theta0
+from immp_core.pretrain import initial_checkpoint, pretrain_domain
 
 # Table rows in the paper's order: (key, label).
 METHODS = (
@@ -79,8 +79,13 @@ def build_pool(
     device: torch.device,
     config: dict[str, Any] | None = None,
 ) -> float:
-    """Pre-merge every source of `target` that the pool does not hold yet; seconds spent."""
+    """Pre-merge every source of `target` that the pool does not hold yet; seconds spent.
+
+    A pool built under another config (or architecture) is refused up front rather than
+    reused: its theta_0 differs from the one this experiment would start from.
+    """
     start = time.perf_counter()
+    write_theta0(pool_dir, initial_checkpoint(architecture, config, seed=0))
     held = {entry["domain"] for entry in read_manifest(pool_dir)["entries"]}
     for source in sources_for(target):
         if source in held:

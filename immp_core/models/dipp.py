@@ -11,9 +11,11 @@ nonlinear optimiser that refines the initial plan under a learned cost; the deco
 plan is the output. The collision awareness the optimiser's safety cost provided comes
 from the 0.1 x CHOMP term of the loss instead, as for the other backbones.
 
-Loss = MSE(plan, ego future) + 0.1 x CHOMP(plan, neighbours' futures)
-       + 1.0 x masked MSE(predictions, neighbours' futures); the prediction weight 1.0
-gives both decoders the same scale of error signal (both are MSEs in m^2).
+Loss = imitation(plan, ego future) + 0.1 x CHOMP(plan, neighbours' futures)
+       + 1.0 x masked imitation(predictions, neighbours' futures); the prediction weight
+1.0 gives both decoders the same scale of error signal (the same term, in the same
+unit). The imitation term is the mean displacement (L2, the training form of ADE) by
+default, or the reference's MSE with `imitation_loss="mse"`.
 Both decoders predict corrections to constant velocity (positions = constant-velocity
 extrapolation + cumulative displacements) and start at zero, like the GameTheoretic
 heads: theta_0 plans exactly like the constant-velocity baseline.
@@ -29,7 +31,7 @@ from torch import nn
 from immp_core import PRED_STEPS
 from immp_core.data.batch import Batch
 from immp_core.errors import UnknownNameError
-from immp_core.losses import chomp_collision_cost, masked_mse
+from immp_core.losses import check_imitation_loss, chomp_collision_cost, imitation_loss
 from immp_core.models.base import ModuleGroup, Planner
 from immp_core.models.layers import MaskedHistoryEncoder, constant_velocity, zero_linear
 from immp_core.models.registry import register
@@ -43,6 +45,11 @@ class DippConfig:
     feedforward: int = 128
     collision_weight: float = 0.1
     prediction_weight: float = 1.0
+    # "displacement" (mean L2, the training form of ADE) or "mse"; plan and prediction.
+    imitation_loss: str = "displacement"
+
+    def __post_init__(self) -> None:
+        check_imitation_loss(self.imitation_loss)
 
 
 def _decoder(hidden: int) -> nn.Sequential:
@@ -107,9 +114,14 @@ class Dipp(Planner):
         if stage != "planner":
             raise UnknownNameError(f"unknown stage '{stage}' (known: planner)")
         plan, predictions = self.plan_and_predict(batch)
-        imitation = nn.functional.mse_loss(plan, batch.ego_future)
+        imitation = imitation_loss(self.config.imitation_loss, plan, batch.ego_future)
         collision = chomp_collision_cost(plan, batch.neighbor_future, batch.neighbor_future_mask)
-        prediction = masked_mse(predictions, batch.neighbor_future, batch.neighbor_future_mask)
+        prediction = imitation_loss(
+            self.config.imitation_loss,
+            predictions,
+            batch.neighbor_future,
+            batch.neighbor_future_mask,
+        )
         return (
             imitation
             + self.config.collision_weight * collision

@@ -5,10 +5,13 @@ histories (an LSTM per history, masked attention over agents, a displacement hea
 The planner encodes the ego history, each neighbour's history and each neighbour's
 FORECAST (never its ground-truth future), lets the ego attend to the neighbours, and
 decodes 12 displacements. Training runs in two stages: the forecaster first (masked
-MSE against the neighbours' futures), then the planner with the forecaster frozen
-(MSE against the ego's future + 0.1 x CHOMP against the neighbours' futures); the
+imitation of the neighbours' futures), then the planner with the forecaster frozen
+(imitation of the ego's future + 0.1 x CHOMP against the neighbours' futures); the
 forecast is detached, so the planner stage never moves forecaster weights. IMMP's
-risky-forecast game is left out, as in the paper (suppl. B).
+risky-forecast game is left out, as in the paper (suppl. B). The imitation term is the
+mean displacement (L2, the training form of ADE) by default, or the reference's MSE
+with `imitation_loss="mse"`: on zara2, MSE-trained planners beat constant velocity on
+MSE but not on ADE (README, "Imitation loss").
 
 Both heads predict corrections to constant velocity: positions = constant-velocity
 extrapolation + cumulative sum of the predicted displacements, and the heads start at
@@ -26,7 +29,7 @@ from torch import nn
 from immp_core import PRED_STEPS
 from immp_core.data.batch import Batch
 from immp_core.errors import UnknownNameError
-from immp_core.losses import chomp_collision_cost, masked_mse
+from immp_core.losses import check_imitation_loss, chomp_collision_cost, imitation_loss
 from immp_core.models.base import ModuleGroup, Planner
 from immp_core.models.layers import (
     MaskedAttention,
@@ -44,6 +47,11 @@ from immp_core.models.registry import register
 class GameTheoreticConfig:
     hidden: int = 64
     collision_weight: float = 0.1
+    # "displacement" (mean L2, the training form of ADE) or "mse" (the reference's).
+    imitation_loss: str = "displacement"
+
+    def __post_init__(self) -> None:
+        check_imitation_loss(self.imitation_loss)
 
 
 class Forecaster(nn.Module):
@@ -143,12 +151,15 @@ class GameTheoretic(Planner):
 
     def loss(self, batch: Batch, stage: str) -> torch.Tensor:
         if stage == "forecaster":
-            return masked_mse(
-                self.forecast(batch), batch.neighbor_future, batch.neighbor_future_mask
+            return imitation_loss(
+                self.config.imitation_loss,
+                self.forecast(batch),
+                batch.neighbor_future,
+                batch.neighbor_future_mask,
             )
         if stage == "planner":
             plan = self(batch)
-            imitation = nn.functional.mse_loss(plan, batch.ego_future)
+            imitation = imitation_loss(self.config.imitation_loss, plan, batch.ego_future)
             collision = chomp_collision_cost(
                 plan, batch.neighbor_future, batch.neighbor_future_mask
             )

@@ -38,6 +38,6 @@ def build(name: str, config: dict[str, Any] | None = None) -> Planner:
     cls = architecture_class(name)
     try:
         cfg = cls.config_class(**(config or {}))
-    except TypeError as exc:
+    except (TypeError, ValueError) as exc:
         raise UnknownNameError(f"bad config for architecture '{name}': {exc}") from exc
     return cls(cfg)

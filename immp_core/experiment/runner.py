@@ -233,6 +233,7 @@ def _run_seed(
                 **common,
                 "granularity": granularity,
                 "epochs": budget.merge_epochs,
+                "lr": budget.merge_lr,
                 "patience": budget.patience,
             },
             device=device,

@@ -11,7 +11,7 @@ import torch
 
 from immp_core.checkpoints import Checkpoint, CheckpointMeta, load_checkpoint
 from immp_core.cli import main
-from immp_core.data.batch import collate, iterate_batches
+from immp_core.data.batch import collate
 from immp_core.data.domains import load_split
 from immp_core.data.samples import SampleSet
 from immp_core.errors import (
@@ -248,12 +248,12 @@ def test_refuses_other_theta0_architecture_or_config(theta0, pool, splits: Split
         )
 
 
-def test_learned_merge_lowers_target_loss_and_prefers_the_useful_member(
+def test_learned_merge_lowers_target_val_ade_and_prefers_the_useful_member(
     theta0, pool, splits: Splits
 ):
     result = run_merge("immp", theta0, pool, *splits, {"epochs": 6, "lr": 0.05, "batch_size": 32})
-    start = result.history[0]["val_loss"]
-    best = result.lineage["selected"]["val_loss"]
+    start = result.history[0]["val_ade"]
+    best = result.lineage["selected"]["val_ade"]
     assert best < 0.95 * start
     weights = result.weights
     assert weights is not None and set(weights) == {
@@ -265,12 +265,10 @@ def test_learned_merge_lowers_target_loss_and_prefers_the_useful_member(
     useful = np.mean(list(weights["ethucy-wo-eth/best_ade"].values()))
     noise = np.mean(list(weights["crowdnav/best_ade"].values()))
     assert useful > 1 / 3 > noise
-    # The returned state is the merge the lineage describes: its val loss is `best`.
+    # The returned state is the merge the lineage describes: its val plan ADE is `best`.
     model = theta0.build_model()
     model.load_state_dict(result.state)
-    with torch.no_grad():
-        losses = [float(model.loss(b, "planner")) * len(b) for b in iterate_batches(splits[1], 32)]
-    assert math.isclose(sum(losses) / len(splits[1]), best, rel_tol=1e-4)
+    assert math.isclose(evaluate(model, splits[1])["ade"], best, rel_tol=1e-4)
 
 
 def test_finetune_follows_the_merge_and_never_worsens_val(theta0, pool, splits: Splits):
@@ -284,7 +282,7 @@ def test_finetune_follows_the_merge_and_never_worsens_val(theta0, pool, splits: 
     phases = [entry["phase"] for entry in result.history]
     assert phases.count("finetune") >= 2 and phases.index("finetune") > phases.index("merge")
     selected = result.lineage["selected"]
-    assert selected["finetune_val_loss"] <= selected["val_loss"]
+    assert selected["finetune_val_ade"] <= selected["val_ade"]
 
 
 def test_progress_is_reported_and_cancel_stops_between_steps(theta0, pool, splits: Splits):
@@ -324,7 +322,7 @@ def test_task_arithmetic_grid_runs_from_one_to_one_over_pool(theta0, pool, split
     assert scales[0] == 1.0 and math.isclose(scales[-1], 1 / len(pool))
     chosen = result.lineage["selected"]
     assert chosen["lambda"] in scales
-    assert chosen["val_loss"] == min(entry["val_loss"] for entry in result.history)
+    assert chosen["val_ade"] == min(entry["val_ade"] for entry in result.history)
 
 
 def test_registry_declares_methods_and_checks_parameters(theta0, pool, splits: Splits):

@@ -47,18 +47,18 @@ class ClosedFormMerge(MergeMethod):
         best: tuple[float, float] | None = None
         for scale in candidates:
             context.progress.check()
-            val_loss = context.val_loss(vectors.assemble({"model": scale * combined}))
-            history.append({"phase": "select", "lambda": scale, "val_loss": val_loss})
-            if best is None or val_loss < best[0]:
-                best = (val_loss, scale)
-            context.progress.advance(val_loss)
+            val_ade = context.val_ade(vectors.assemble({"model": scale * combined}))
+            history.append({"phase": "select", "lambda": scale, "val_ade": val_ade})
+            if best is None or val_ade < best[0]:
+                best = (val_ade, scale)
+            context.progress.advance()
         assert best is not None  # every method offers at least one candidate
-        best_loss, best_scale = best
+        best_ade, best_scale = best
         return MethodOutput(
             parameters=vectors.assemble({"model": best_scale * combined}),
             weights=None,
             history=history,
-            selected={"lambda": best_scale, "val_loss": best_loss},
+            selected={"lambda": best_scale, "val_ade": best_ade},
         )
 
 

@@ -16,7 +16,7 @@ from immp_core.data.batch import Batch, iterate_batches
 from immp_core.data.samples import SampleSet
 from immp_core.errors import OperationCancelledError
 from immp_core.merge.task_vectors import TaskVectors, parameter_groups
-from immp_core.merge.validation import mean_loss
+from immp_core.merge.validation import mean_plan_ade
 from immp_core.models.base import Planner
 
 ProgressCallback = Callable[[float, float | None], None]
@@ -48,10 +48,10 @@ class Progress:
         """Count work that will not run (epochs saved by early stopping) as done."""
         self.done = min(self.total, max(self.done, done))
 
-    def finish(self, loss: float | None) -> None:
+    def finish(self) -> None:
         self.done = self.total
         if self.callback is not None:
-            self.callback(1.0, loss)
+            self.callback(1.0, None)
 
 
 class _StageLoss(nn.Module):
@@ -107,7 +107,7 @@ class MergeContext:
 
     @property
     def stage(self) -> str:
-        """The stage whose loss is L_total, the objective every method selects with."""
+        """The stage whose loss is L_total, the objective learned methods train on."""
         return self.model.stages[-1]
 
     def task_vectors(self, granularity: str) -> TaskVectors:
@@ -138,11 +138,16 @@ class MergeContext:
         tensors.update({f"planner.{name}": t for name, t in self.buffers.items()})
         return functional_call(self._loss_module, tensors, (batch, self.stage))
 
-    def val_loss(self, parameters: Mapping[str, torch.Tensor]) -> float:
-        """Mean L_total over the target validation split with these parameters."""
+    def plan_with(self, parameters: Mapping[str, torch.Tensor], batch: Batch) -> torch.Tensor:
+        """The plan of the model whose parameters are `parameters`."""
+        tensors = {**parameters, **self.buffers}
+        return functional_call(self.model, tensors, (batch,))
+
+    def val_ade(self, parameters: Mapping[str, torch.Tensor]) -> float:
+        """Mean plan ADE over the target validation split with these parameters."""
         self.model.eval()
-        return mean_loss(
-            lambda batch: self.loss_with(parameters, batch),
+        return mean_plan_ade(
+            lambda batch: self.plan_with(parameters, batch),
             self.val,
             batch_size=self.batch_size,
             max_neighbors=self.max_neighbors,

@@ -1,4 +1,4 @@
-"""Ordinary fine-tuning of a planner's last stage on a target split, kept at its best on val."""
+"""Ordinary fine-tuning of a planner's last stage on a target split, kept at its best val ADE."""
 
 from __future__ import annotations
 
@@ -10,10 +10,10 @@ import torch
 from immp_core.data.batch import iterate_batches
 from immp_core.data.samples import SampleSet
 from immp_core.merge.context import Progress
-from immp_core.merge.validation import mean_loss
+from immp_core.merge.validation import mean_plan_ade
 from immp_core.models.base import Planner
 
-# Halve the learning rate after this many epochs without a better validation loss.
+# Halve the learning rate after this many epochs without a better validation plan ADE.
 PLATEAU_PATIENCE = 2
 PLATEAU_FACTOR = 0.5
 
@@ -32,10 +32,11 @@ def finetune(
     device: torch.device | str = "cpu",
     progress: Progress | None = None,
 ) -> list[dict[str, Any]]:
-    """Train `model`'s last stage in place with Adam; return per-epoch history.
+    """Train `model`'s last stage in place with Adam on L_total; return per-epoch history.
 
-    Epoch 0 is the model as given, so the kept state is never worse on `val` than the
-    start; training stops after `patience` epochs without improvement.
+    The state kept is the one with the best plan ADE on `val`. Epoch 0 is the model as
+    given, so it is never worse on `val` than the start; training stops after
+    `patience` epochs without improvement.
     """
     stage = model.stages[-1]
     model.to(device)
@@ -47,20 +48,20 @@ def finetune(
         optimizer, factor=PLATEAU_FACTOR, patience=PLATEAU_PATIENCE
     )
 
-    def val_loss() -> float:
+    def val_ade() -> float:
         model.eval()
-        return mean_loss(
-            lambda batch: model.loss(batch, stage),
+        return mean_plan_ade(
+            model,
             val,
             batch_size=batch_size,
             max_neighbors=max_neighbors,
             device=device,
         )
 
-    best_loss = val_loss()
+    best_ade = val_ade()
     best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
     history: list[dict[str, Any]] = [
-        {"phase": "finetune", "epoch": 0, "train_loss": None, "val_loss": best_loss, "lr": lr}
+        {"phase": "finetune", "epoch": 0, "train_loss": None, "val_ade": best_ade, "lr": lr}
     ]
     stale = 0
     for epoch in range(1, epochs + 1):
@@ -83,19 +84,19 @@ def finetune(
             count += len(batch)
             if progress is not None:
                 progress.advance(loss.detach())
-        current = val_loss()
+        current = val_ade()
         scheduler.step(current)
         history.append(
             {
                 "phase": "finetune",
                 "epoch": epoch,
                 "train_loss": float(total) / max(count, 1),
-                "val_loss": current,
+                "val_ade": current,
                 "lr": optimizer.param_groups[0]["lr"],
             }
         )
-        if current < best_loss:
-            best_loss, stale = current, 0
+        if current < best_ade:
+            best_ade, stale = current, 0
             best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
         else:
             stale += 1

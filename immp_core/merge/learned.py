@@ -5,8 +5,9 @@ no global lambda (as the reference code). w trains with Adam on the target train
 using the planner's L_total (the loss of its last stage), evaluated by
 `torch.func.functional_call` on tensors rebuilt every step with one matrix product per
 group. The learning rate halves on a validation plateau (stepped once per epoch on the
-validation loss, not per batch); training stops early when validation stops improving,
-and the best-on-validation weights are kept (epoch 0, the uniform merge, included).
+validation plan ADE, not per batch); training stops early when validation stops
+improving, and the best-on-validation weights are kept (epoch 0, the uniform merge,
+included).
 Optionally the merged planner is then fine-tuned as an ordinary model.
 """
 
@@ -43,7 +44,7 @@ class LearnedMerge(MergeMethod):
             "patience",
             "int",
             5,
-            "epochs without a better validation loss before stopping",
+            "epochs without a better validation plan ADE before stopping",
             minimum=1,
         ),
         MethodParameter(
@@ -72,14 +73,14 @@ class LearnedMerge(MergeMethod):
         steps = context.steps_per_epoch()
         context.progress.plan((params["epochs"] + params["finetune_epochs"]) * steps)
 
-        best_loss = context.val_loss(vectors.merge(weights.detach()))
+        best_ade = context.val_ade(vectors.merge(weights.detach()))
         best_weights, best_epoch, stale = weights.detach().clone(), 0, 0
         history: list[dict[str, Any]] = [
             {
                 "phase": "merge",
                 "epoch": 0,
                 "train_loss": None,
-                "val_loss": best_loss,
+                "val_ade": best_ade,
                 "lr": params["lr"],
             }
         ]
@@ -96,19 +97,19 @@ class LearnedMerge(MergeMethod):
                 total += loss.detach() * len(batch)
                 count += len(batch)
                 context.progress.advance(loss.detach())
-            current = context.val_loss(vectors.merge(weights.detach()))
+            current = context.val_ade(vectors.merge(weights.detach()))
             scheduler.step(current)
             history.append(
                 {
                     "phase": "merge",
                     "epoch": epoch,
                     "train_loss": float(total) / max(count, 1),
-                    "val_loss": current,
+                    "val_ade": current,
                     "lr": optimizer.param_groups[0]["lr"],
                 }
             )
-            if current < best_loss:
-                best_loss, best_weights, best_epoch, stale = (
+            if current < best_ade:
+                best_ade, best_weights, best_epoch, stale = (
                     current,
                     weights.detach().clone(),
                     epoch,
@@ -122,7 +123,7 @@ class LearnedMerge(MergeMethod):
         context.progress.skip_to(params["epochs"] * steps)
 
         parameters = vectors.merge(best_weights)
-        selected: dict[str, Any] = {"best_epoch": best_epoch, "val_loss": best_loss}
+        selected: dict[str, Any] = {"best_epoch": best_epoch, "val_ade": best_ade}
         if params["finetune_epochs"] > 0:
             model = copy.deepcopy(context.model)
             model.load_state_dict(context.full_state(parameters))
@@ -141,7 +142,7 @@ class LearnedMerge(MergeMethod):
             )
             history.extend(tuned)
             parameters = {name: p.detach() for name, p in model.named_parameters()}
-            selected["finetune_val_loss"] = min(entry["val_loss"] for entry in tuned)
+            selected["finetune_val_ade"] = min(entry["val_ade"] for entry in tuned)
         report = {
             label: {group: float(best_weights[i, j]) for j, group in enumerate(vectors.groups)}
             for i, label in enumerate(context.labels)

@@ -64,9 +64,7 @@ def run_merge(
         torch.manual_seed(resolved["seed"])
         output = plugin.run(context, resolved)
     state = context.full_state(output.parameters)
-    context.progress.finish(
-        output.selected.get("finetune_val_loss", output.selected.get("val_loss"))
-    )
+    context.progress.finish()
     lineage = {
         "method": method,
         "params": resolved,

@@ -16,7 +16,13 @@ from immp_core.experiment.runner import ExperimentResult, MethodRun
 
 def _result() -> ExperimentResult:
     result = ExperimentResult(
-        "thor", "gametheoretic", [0, 1], ["crowdnav"], ["crowdnav:best_ade:3"], Budget()
+        "thor",
+        "gametheoretic",
+        [0, 1],
+        ["crowdnav"],
+        ["crowdnav:best_ade:3"],
+        Budget(),
+        config={"hidden": 64, "imitation_loss": "displacement"},
     )
     for seed, ade in ((0, 0.5), (1, 0.7)):
         metrics = {"ade": ade, "fde": 2 * ade, "cr": 0.01, "mr": 0.5, "jerk": 0.1}
@@ -42,7 +48,9 @@ def test_reports_are_written_in_table_layout(tmp_path: Path) -> None:
     assert "| Method | ADE ↓ | Col. Rate ↓ | FDE ↓ | Miss Rate ↓ | Jerk ↓ | Cost |" in table
     assert "| IMMP | **0.6000 ± 0.1414** |" in table
     assert "x6" in table
+    assert "Backbone config: hidden=64, imitation_loss=displacement" in table
     payload = json.loads((tmp_path / "results.json").read_text())
+    assert payload["config"]["imitation_loss"] == "displacement"
     assert len(payload["runs"]) == 4 and payload["command"].startswith("immp experiment")
     with (tmp_path / "results.csv").open() as handle:
         assert [row["method"] for row in csv.DictReader(handle)] == ["immp", "ensemble_avg"]

@@ -61,6 +61,7 @@ def write_reports(
         "sources": result.sources,
         "pool_members": result.pool_members,
         "budget": asdict(result.budget),
+        "config": result.config,
         "command": command,
         "wall_seconds": wall_seconds,
         "pool_seconds": result.pool_seconds,
@@ -98,6 +99,8 @@ def write_reports(
         "",
         f"Wall time: {wall_seconds / 60:.1f} min (pool building {result.pool_seconds / 60:.1f} "
         "min of it). Budget: " + ", ".join(f"{k}={v}" for k, v in asdict(result.budget).items()),
+        "",
+        "Backbone config: " + ", ".join(f"{k}={v}" for k, v in sorted(result.config.items())),
         "",
     ]
     (out_dir / "results.md").write_text("\n".join(lines))

@@ -68,6 +68,7 @@ class ExperimentResult:
     budget: Budget
     runs: list[MethodRun] = field(default_factory=list)
     pool_seconds: float = 0.0
+    config: dict[str, Any] = field(default_factory=dict)  # the backbone's, from theta_0
     plans: dict[str, torch.Tensor] = field(default_factory=dict)  # seed 0 test plans
 
 
@@ -131,6 +132,7 @@ def run_experiment(
         [f"{m.meta.domain}:{m.meta.selection}:{m.meta.epoch}" for m in pool.members],
         budget,
         pool_seconds=pool_seconds,
+        config=dict(pool.theta0.config),
     )
 
     def record(

@@ -20,7 +20,8 @@ class Budget:
     merge_epochs: int = 40  # learned-merge weight epochs (early stopping on target val)
     # Our targets give 10-30 steps per epoch; at the paper's 1e-3 the weights moved only
     # 0.01-0.03 in 5 epochs on THÖR (measured), so the merge weights learn at 1e-2 (the
-    # rate the paper uses for DTPP).
+    # rate the paper uses for DTPP). It can overshoot: module-level weights on
+    # thor/gametheoretic got worse on val from the first epoch (README, ablations).
     merge_lr: float = 1e-2
     finetune_epochs: int = 15  # IMMP + fine-tune and domain adaptation
     finetune_lr: float = 1e-3

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from typing import Any
 
 from pydantic import ValidationError
 
@@ -13,7 +14,7 @@ from service.errors import InvalidInputError, PayloadTooLargeError
 from service.names import check_filename
 from service.schemas import CheckpointMetadata
 from service.stores.blobs import BlobStore
-from service.stores.metadata import CheckpointQuery, MetadataStore
+from service.stores.metadata import MAX_PAGE_SIZE, CheckpointQuery, MetadataStore
 from service.stores.records import CheckpointRecord, NewCheckpoint, Page
 
 # First bytes of pickle protocol 2+ streams and of torch.save's zip container.
@@ -66,6 +67,30 @@ def _disagreements(claimed: CheckpointMetadata, header: CheckpointHeader) -> lis
     return wrong
 
 
+def matching_init(
+    store: MetadataStore, theta0_sha256: str, config: dict[str, Any] | None
+) -> CheckpointRecord | None:
+    """The registered theta_0 with this state hash and config, if any.
+
+    Two theta_0 files can share a state hash and differ in config (a setting that
+    changes no tensor, such as the imitation loss); members merge only with their own.
+    A row without a config (registered before revision 0002) matches any config.
+    """
+    cursor = None
+    while True:
+        page = store.list_checkpoints(
+            CheckpointQuery(
+                selection="init", theta0_sha256=theta0_sha256, limit=MAX_PAGE_SIZE, cursor=cursor
+            )
+        )
+        for init in page.items:
+            if config is None or init.config is None or init.config == config:
+                return init
+        if page.next_cursor is None:
+            return None
+        cursor = page.next_cursor
+
+
 def _check_theta0(store: MetadataStore, header: CheckpointHeader) -> None:
     """A non-init checkpoint must start from a theta_0 already in the registry."""
     if header.meta.selection == "init":
@@ -83,6 +108,12 @@ def _check_theta0(store: MetadataStore, header: CheckpointHeader) -> None:
         raise InvalidInputError(
             f"theta_0 {inits[0].id} is a '{inits[0].architecture}' checkpoint, this one is "
             f"'{header.architecture}'",
+            code="theta0_mismatch",
+        )
+    if matching_init(store, header.meta.theta0_sha256, header.config) is None:
+        raise InvalidInputError(
+            f"no registered theta_0 {header.meta.theta0_sha256[:12]}... has this checkpoint's "
+            f"config {header.config}; upload the 'init' checkpoint it was trained from first",
             code="theta0_mismatch",
         )
 
@@ -132,6 +163,7 @@ def register_checkpoint(
             theta0_sha256=header.meta.theta0_sha256,
             size=header.size,
             blob_key=key,
+            config=header.config,
         )
     )
 

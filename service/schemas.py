@@ -38,6 +38,7 @@ class CheckpointOut(BaseModel):
     metrics: dict[str, float]
     theta0_sha256: str
     size: int
+    config: dict[str, Any] | None
     created_at: datetime
     file_url: str
 

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
 from immp_core.merge import merge_method
+from service.checkpoints import matching_init
 from service.errors import ConflictError, InvalidInputError
 from service.jobs.executor import JobExecutor
 from service.jobs.reporter import now
@@ -82,6 +84,13 @@ def _members(store: MetadataStore, request: MergeJobIn) -> list[CheckpointRecord
             "different initialisations do not add up",
             code="incompatible_checkpoints",
         )
+    configs = {json.dumps(m.config, sort_keys=True) for m in members if m.config is not None}
+    if len(configs) > 1:
+        raise InvalidInputError(
+            f"the checkpoints were trained under {len(configs)} different backbone configs "
+            f"({'; '.join(sorted(configs))}); only one config merges at a time",
+            code="incompatible_checkpoints",
+        )
     return members
 
 
@@ -109,12 +118,12 @@ def submit_job(store: MetadataStore, executor: JobExecutor, request: MergeJobIn)
     dataset = store.get_dataset(request.target_dataset_id)
     members = _members(store, request)
     theta0_sha256 = members[0].theta0_sha256
-    inits = store.list_checkpoints(
-        CheckpointQuery(selection="init", theta0_sha256=theta0_sha256, limit=1)
-    ).items
-    if not inits:
+    config = next((m.config for m in members if m.config is not None), None)
+    init = matching_init(store, theta0_sha256, config)
+    if init is None:
         raise InvalidInputError(
-            f"theta_0 {theta0_sha256[:12]}... of these checkpoints is not registered",
+            f"theta_0 {theta0_sha256[:12]}... of these checkpoints is not registered"
+            + ("" if config is None else f" with their config {config}"),
             code="unknown_theta0",
         )
     job = store.add_job(
@@ -122,7 +131,7 @@ def submit_job(store: MetadataStore, executor: JobExecutor, request: MergeJobIn)
             **request.model_dump(mode="json"),
             "target_dataset_id": dataset.id,
             "checkpoint_ids": [member.id for member in members],
-            "theta0_checkpoint_id": inits[0].id,
+            "theta0_checkpoint_id": init.id,
             "params": params,
         }
     )

@@ -220,6 +220,7 @@ def register_model(
             theta0_sha256=meta.theta0_sha256,
             size=len(data),
             blob_key=key,
+            config=inputs.theta0.config,
         )
     )
     return store.add_model(

@@ -64,6 +64,7 @@ class CheckpointRow(Base):
     size: Mapped[int] = mapped_column(BigInteger)
     blob_key: Mapped[str] = mapped_column(String(128))
     created_at: Mapped[datetime] = mapped_column(index=True)
+    config: Mapped[dict[str, Any] | None]  # NULL for rows registered before revision 0002
 
 
 class DatasetRow(Base):

@@ -42,6 +42,8 @@ class NewCheckpoint(Record):
     theta0_sha256: str
     size: int
     blob_key: str
+    # The backbone config from the file header; None for rows older than revision 0002.
+    config: dict[str, Any] | None = None
 
 
 class CheckpointRecord(NewCheckpoint):

@@ -244,3 +244,59 @@ def test_cancel_a_queued_job_and_unknown_ids(module_service_env, pool) -> None:
     assert (r.status_code, r.json()["code"]) == (404, "model_not_found")
     r = env.http.post("/merge-jobs", json=job_body(pool))
     assert r.status_code == 401
+
+
+def test_mixed_configs_are_refused_at_upload_and_submit(
+    service_env, tiny_models, upload_parts
+) -> None:
+    """Same theta_0 tensors, two configs (the imitation loss changes no tensor)."""
+    env = service_env
+    theta0, member = tiny_models.theta0, tiny_models.member("eth", "best_ade")
+    mse_config = {**theta0.config, "imitation_loss": "mse"}
+    mse_theta0 = Checkpoint(theta0.architecture, mse_config, theta0.meta, theta0.state)
+    hotel = tiny_models.member("hotel", "best_ade")
+    mse_member = Checkpoint(hotel.architecture, mse_config, hotel.meta, hotel.state)
+    ids = {}
+    for name, ckpt in (("init", theta0), ("eth", member)):
+        r = env.http.post("/checkpoints", headers=env.auth(), **upload_parts(ckpt))
+        assert r.status_code == 201, r.text
+        ids[name] = r.json()["id"]
+    assert r.json()["config"] == theta0.config
+
+    # Without its own theta_0 the MSE member is refused, and nothing is written.
+    before = env.snapshot()
+    r = env.http.post("/checkpoints", headers=env.auth(), **upload_parts(mse_member))
+    assert (r.status_code, r.json()["code"]) == (422, "theta0_mismatch"), r.text
+    assert env.snapshot() == before
+
+    for name, ckpt in (("mse_init", mse_theta0), ("mse", mse_member)):
+        r = env.http.post("/checkpoints", headers=env.auth(), **upload_parts(ckpt))
+        assert r.status_code == 201, r.text
+        ids[name] = r.json()["id"]
+    r = env.http.post(
+        "/datasets",
+        headers=env.auth(),
+        files={"file": ("thor1.csv", thor_table())},
+        data={"name": "thor1", "fps": str(THOR_FPS)},
+    )
+    assert r.status_code == 201, r.text
+    body = {"architecture": theta0.architecture, "target_dataset_id": r.json()["id"]}
+
+    before = env.snapshot()["rows"]["merge_jobs"]
+    r = env.http.post(
+        "/merge-jobs", headers=env.auth(), json={**body, "checkpoint_ids": [ids["eth"], ids["mse"]]}
+    )
+    assert (r.status_code, r.json()["code"]) == (422, "incompatible_checkpoints"), r.text
+    assert "config" in r.json()["detail"]
+    assert env.snapshot()["rows"]["merge_jobs"] == before
+
+    # One config alone is fine, and the job starts from the theta_0 of that config.
+    r = env.http.post(
+        "/merge-jobs",
+        headers=env.auth(),
+        json={**body, "checkpoint_ids": [ids["mse"]], "method": "average"},
+    )
+    assert r.status_code == 202, r.text
+    job = env.app.state.metadata_store.get_job(r.json()["id"])
+    assert job.request["theta0_checkpoint_id"] == ids["mse_init"]
+    assert wait_for(env, job.id, finished)["status"] == "succeeded"

@@ -27,6 +27,17 @@ def finished(job: dict) -> bool:
     return job["status"] in ("succeeded", "failed", "cancelled")
 
 
+def upload_thor_dataset(env) -> str:
+    r = env.http.post(
+        "/datasets",
+        headers=env.auth(),
+        files={"file": ("thor1.csv", thor_table())},
+        data={"name": "thor1", "fps": str(THOR_FPS)},
+    )
+    assert r.status_code == 201, r.text
+    return r.json()["id"]
+
+
 @pytest.fixture(scope="module")
 def pool(module_service_env, tiny_models, upload_parts) -> dict[str, str]:
     env = module_service_env
@@ -40,14 +51,7 @@ def pool(module_service_env, tiny_models, upload_parts) -> dict[str, str]:
         r = env.http.post("/checkpoints", headers=env.auth(), **upload_parts(ckpt))
         assert r.status_code == 201, r.text
         ids[name] = r.json()["id"]
-    r = env.http.post(
-        "/datasets",
-        headers=env.auth(),
-        files={"file": ("thor1.csv", thor_table())},
-        data={"name": "thor1", "fps": str(THOR_FPS)},
-    )
-    assert r.status_code == 201, r.text
-    ids["dataset"] = r.json()["id"]
+    ids["dataset"] = upload_thor_dataset(env)
     return ids
 
 
@@ -273,14 +277,7 @@ def test_mixed_configs_are_refused_at_upload_and_submit(
         r = env.http.post("/checkpoints", headers=env.auth(), **upload_parts(ckpt))
         assert r.status_code == 201, r.text
         ids[name] = r.json()["id"]
-    r = env.http.post(
-        "/datasets",
-        headers=env.auth(),
-        files={"file": ("thor1.csv", thor_table())},
-        data={"name": "thor1", "fps": str(THOR_FPS)},
-    )
-    assert r.status_code == 201, r.text
-    body = {"architecture": theta0.architecture, "target_dataset_id": r.json()["id"]}
+    body = {"architecture": theta0.architecture, "target_dataset_id": upload_thor_dataset(env)}
 
     before = env.snapshot()["rows"]["merge_jobs"]
     r = env.http.post(

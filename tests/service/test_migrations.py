@@ -12,7 +12,7 @@ from alembic.runtime.migration import MigrationContext
 from service import schema
 from service.errors import SchemaOutOfDateError
 from service.stores.orm import Base
-from service.stores.sql import create_sql_engine
+from service.stores.sql import SqlMetadataStore, create_sql_engine
 
 TABLES = {"checkpoints", "datasets", "merge_jobs", "models", "tokens"}
 
@@ -62,4 +62,23 @@ def test_foreign_keys_are_enforced(tmp_path: Path) -> None:
             "INSERT INTO models (id, checkpoint_id, lineage, metrics, created_at) "
             "VALUES ('m', 'no-such-checkpoint', '{}', '{}', '2026-01-01 00:00:00')"
         )
+    engine.dispose()
+
+
+def test_upgrade_keeps_checkpoints_registered_before_configs_were_stored(tmp_path: Path) -> None:
+    engine = create_sql_engine(f"sqlite:///{tmp_path / 'immp.db'}")
+    schema.upgrade(engine, "0001")
+    with engine.begin() as conn:
+        conn.exec_driver_sql(
+            "INSERT INTO checkpoints (id, sha256, architecture, component, domain, selection, "
+            "epoch, metrics, theta0_sha256, size, blob_key, created_at) VALUES ('ck_old', "
+            "'aa', 'dipp', 'planner', 'eth', 'best_ade', NULL, '{\"ade\": 0.5}', 'bb', 10, "
+            "'aa', '2026-01-01 00:00:00')"
+        )
+    schema.upgrade(engine)
+    record = SqlMetadataStore(engine).get_checkpoint("ck_old")
+    assert (record.config, record.metrics, record.domain) == (None, {"ade": 0.5}, "eth")
+    schema.downgrade(engine, "0001")
+    with engine.connect() as conn:
+        assert conn.exec_driver_sql("SELECT domain FROM checkpoints").scalar() == "eth"
     engine.dispose()

@@ -8,31 +8,26 @@ predictions weigh as much as its plan), which would pick epochs for the wrong re
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import torch
+from torch import nn
 
-from immp_core.data.batch import Batch, iterate_batches
 from immp_core.data.samples import SampleSet
 from immp_core.errors import InvalidParameterError
+from immp_core.evaluate import PlanFunction, evaluate
 
 
 def mean_plan_ade(
-    plan: Callable[[Batch], torch.Tensor],
+    plan: nn.Module | PlanFunction,
     samples: SampleSet,
     *,
     batch_size: int,
     max_neighbors: int | None,
     device: torch.device | str,
 ) -> float:
-    """Mean over `samples` of the plan's average displacement error, without gradients."""
+    """The plan's ADE over `samples` (`evaluate`'s), refusing an empty split."""
     if len(samples) == 0:
         raise InvalidParameterError("the target validation split has no samples to select with")
-    total, count = 0.0, 0
-    with torch.no_grad():
-        for batch in iterate_batches(samples, batch_size, max_neighbors=max_neighbors):
-            batch = batch.to(device)
-            error = (plan(batch) - batch.ego_future).norm(dim=-1).mean(dim=-1)
-            total += float(error.sum())
-            count += len(batch)
-    return total / count
+    metrics = evaluate(
+        plan, samples, batch_size=batch_size, max_neighbors=max_neighbors, device=device
+    )
+    return metrics["ade"]

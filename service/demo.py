@@ -42,25 +42,23 @@ def thor_table(path: Path | None = None) -> bytes:
 def scene_at(table: bytes, fraction: float) -> tuple[dict[str, Any], list[list[float]]]:
     """A /plan scene of the table from `fraction` of its duration on, and the ego's true future."""
     grid = to_grid(read_table(table, THOR_FPS, "demo"))
-    positions, present = grid.positions, grid.present  # (T, A, 2), (T, A)
+    # The history as known at each instant (no later raw sample), the future as interpolated.
+    history, known = grid.observed_positions, grid.observed_present  # (T, A, 2), (T, A)
+    positions, present = grid.positions, grid.present
     start = max(OBS_STEPS - 1, int(fraction * grid.num_steps))
     for now in range(start, grid.num_steps - PRED_STEPS):
         past = slice(now - OBS_STEPS + 1, now + 1)
         future = slice(now + 1, now + 1 + PRED_STEPS)
-        egos = np.flatnonzero(present[past].all(0) & present[future].all(0))
+        egos = np.flatnonzero(known[past].all(0) & present[future].all(0))
         if not len(egos):
             continue
         ego = int(egos[0])
         neighbors = [
-            {
-                "history": [
-                    _point(positions, present, s, agent) for s in range(past.start, past.stop)
-                ]
-            }
-            for agent in np.flatnonzero(present[now]).tolist()
+            {"history": [_point(history, known, s, agent) for s in range(past.start, past.stop)]}
+            for agent in np.flatnonzero(known[now]).tolist()
             if agent != ego
         ]
-        scene = {"ego_history": positions[past, ego].tolist(), "neighbors": neighbors}
+        scene = {"ego_history": history[past, ego].tolist(), "neighbors": neighbors}
         return scene, positions[future, ego].tolist()
     raise RuntimeError("no complete 8 + 12 step window in the table after that point")
 

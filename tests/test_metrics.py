@@ -188,7 +188,15 @@ def straight_line_tracks() -> GridTracks:
     present = np.ones((30, 2), dtype=bool)
     present[15, 1] = False  # a gap the diagonal walker's windows must step over
     return GridTracks(
-        positions, present, np.array([1, 2]), np.zeros(2, dtype=bool), 0.0, 0.4, "hand-made"
+        positions,
+        present,
+        positions,
+        present,
+        np.array([1, 2]),
+        np.zeros(2, dtype=bool),
+        0.0,
+        0.4,
+        "hand-made",
     )
 
 
@@ -212,8 +220,12 @@ def test_constant_velocity_over_gaps_and_single_points():
     mask[2, :7] = False  # one point only: stay
     past[2, :7] = 5.0
     batch = Batch(
-        past, mask, torch.zeros(3, 12, 2), torch.zeros(3, 1, 8, 2),
-        torch.zeros(3, 1, 8, dtype=torch.bool), torch.zeros(3, 1, 12, 2),
+        past,
+        mask,
+        torch.zeros(3, 12, 2),
+        torch.zeros(3, 1, 8, 2),
+        torch.zeros(3, 1, 8, dtype=torch.bool),
+        torch.zeros(3, 1, 12, 2),
         torch.zeros(3, 1, 12, dtype=torch.bool),
     )
     plan = constant_velocity_plan(batch)

@@ -38,8 +38,9 @@ TIME_FRACTIONS = (0.6, 0.2, 0.2)
 EPISODE_FRACTIONS = (0.8, 0.1, 0.1)
 HELD_OUT_FRACTIONS = (0.0, 0.5, 0.5)  # a source's val files -> (unused, val, test)
 SCENES = ("eth", "hotel", "univ", "zara1", "zara2")
-# Bump when the sample builder changes, so every cache entry is rebuilt.
-SAMPLES_VERSION = "1"
+# Bump when the sample builder changes, so every cache entry is rebuilt
+# (2: inputs from the observed grid estimate, no raw sample after the last instant).
+SAMPLES_VERSION = "2"
 
 
 def data_root() -> Path:

@@ -1,5 +1,9 @@
 """Samples: 8 observed + 12 future steps around one ego, in the ego's own frame.
 
+Inputs are built from the grid's observed estimate (raw samples at or before each
+instant, `GridTracks`), futures from its interpolated one, so no raw sample recorded
+after the last observed instant reaches the model, whatever the raw clocks.
+
 Frame choice: the origin is the ego's LAST OBSERVED position (never a future point, so
 nothing of the answer reaches the input), and the axes are rotated so that +x points
 along the ego's observed heading (last observed position minus the earliest observed
@@ -136,8 +140,11 @@ def build_samples(recordings: Sequence[GridTracks], stride: int = 1) -> SampleSe
     counts: list[np.ndarray] = []
     for rec_index, rec in enumerate(recordings):
         for start in range(0, rec.num_steps - window + 1, stride):
-            present = rec.present[start : start + window]
-            pos = rec.positions[start : start + window]
+            # The past as it was known at each instant, the future as best estimated.
+            past_steps = slice(start, start + OBS_STEPS)
+            future_steps = slice(start + OBS_STEPS, start + window)
+            present = np.concatenate([rec.observed_present[past_steps], rec.present[future_steps]])
+            pos = np.concatenate([rec.observed_positions[past_steps], rec.positions[future_steps]])
             candidates = rec.is_robot if rec.is_robot.any() else np.ones_like(rec.is_robot)
             eligible = (
                 candidates

@@ -88,7 +88,7 @@ def _default_token(data_dir: Path) -> str:
 def run_demo(url: str, token: str, epochs: int = 5) -> str:
     """The walk-through; returns the merged model's id."""
     http = httpx.Client(base_url=url, headers={"Authorization": f"Bearer {token}"}, timeout=60)
-    pool = _check(http.get("/admin/pool", params={"limit": 200}))["items"]
+    pool = _check(http.get("/checkpoints", params={"limit": 200}))["items"]
     members = [c for c in pool if c["selection"] not in ("init", "merged")]
     if not members:
         raise SystemExit("the pool is empty: register checkpoints first (`make run` does)")

@@ -7,7 +7,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.stores.records import CheckpointRecord, DatasetRecord
+from service.stores.records import CheckpointRecord, DatasetRecord, Page
 
 Selection = Literal["init", "best_ade", "best_fde", "best_cr", "best_mr", "epoch", "merged"]
 Sha256 = Field(pattern=r"^[0-9a-f]{64}$")
@@ -52,6 +52,10 @@ class CheckpointPage(BaseModel):
     items: list[CheckpointOut]
     next_cursor: str | None
 
+    @classmethod
+    def of(cls, page: Page[CheckpointRecord]) -> CheckpointPage:
+        return cls(items=[CheckpointOut.of(r) for r in page.items], next_cursor=page.next_cursor)
+
 
 class DatasetOut(BaseModel):
     id: str
@@ -64,6 +68,15 @@ class DatasetOut(BaseModel):
     @classmethod
     def of(cls, record: DatasetRecord) -> DatasetOut:
         return cls(**record.model_dump())
+
+
+class DatasetPage(BaseModel):
+    items: list[DatasetOut]
+    next_cursor: str | None
+
+    @classmethod
+    def of(cls, page: Page[DatasetRecord]) -> DatasetPage:
+        return cls(items=[DatasetOut.of(r) for r in page.items], next_cursor=page.next_cursor)
 
 
 class Health(BaseModel):

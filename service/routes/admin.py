@@ -2,45 +2,22 @@
 
 from __future__ import annotations
 
-from typing import Annotated
-
-from fastapi import APIRouter, Query, Response, status
+from fastapi import APIRouter, Response, status
 
 from service import checkpoints
 from service.deps import AdminToken, BlobStoreDep, MetadataStoreDep
-from service.schemas import CheckpointOut, CheckpointPage, Selection
-from service.stores.metadata import MAX_PAGE_SIZE, CheckpointQuery
+from service.listing import CheckpointQueryDep
+from service.schemas import CheckpointPage
 
 router = APIRouter(prefix="/admin", tags=["admin"])
 
 
 @router.get("/pool")
 def list_pool(
-    store: MetadataStoreDep,
-    _token: AdminToken,
-    architecture: str | None = None,
-    domain: str | None = None,
-    selection: Selection | None = None,
-    sort: Annotated[
-        str, Query(description="created_at, epoch, domain, selection or size; '-' descends")
-    ] = "created_at",
-    limit: Annotated[int, Query(ge=1, le=MAX_PAGE_SIZE)] = 50,
-    cursor: str | None = None,
+    query: CheckpointQueryDep, store: MetadataStoreDep, _token: AdminToken
 ) -> CheckpointPage:
-    page = checkpoints.list_pool(
-        store,
-        CheckpointQuery(
-            architecture=architecture,
-            domain=domain,
-            selection=selection,
-            sort=sort,
-            limit=limit,
-            cursor=cursor,
-        ),
-    )
-    return CheckpointPage(
-        items=[CheckpointOut.of(r) for r in page.items], next_cursor=page.next_cursor
-    )
+    """Every checkpoint of the pool, filtered and keyset-paginated (as `GET /checkpoints`)."""
+    return CheckpointPage.of(checkpoints.list_pool(store, query))
 
 
 @router.delete("/checkpoints/{checkpoint_id}", status_code=status.HTTP_204_NO_CONTENT)

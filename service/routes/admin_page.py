@@ -8,7 +8,6 @@ up in access logs and browser history).
 
 from __future__ import annotations
 
-from collections import deque
 from html import escape
 
 from fastapi import APIRouter
@@ -16,8 +15,8 @@ from fastapi.responses import HTMLResponse
 
 from service import checkpoints
 from service.deps import AdminToken, MetadataStoreDep
-from service.stores.metadata import MAX_PAGE_SIZE, CheckpointQuery, MetadataStore
-from service.stores.records import CheckpointRecord, MergeJobRecord, ModelRecord
+from service.stores.metadata import MAX_PAGE_SIZE, CheckpointQuery, JobQuery, MetadataStore
+from service.stores.records import CheckpointRecord, ModelRecord
 
 router = APIRouter(prefix="/admin", tags=["admin"])
 
@@ -50,18 +49,6 @@ def _pool_rows(records: list[CheckpointRecord]) -> list[list[str]]:
         ]
         for r in records
     ]
-
-
-def _recent_jobs(store: MetadataStore) -> list[MergeJobRecord]:
-    # The store lists jobs oldest first only; walk the pages and keep the newest few.
-    recent: deque[MergeJobRecord] = deque(maxlen=RECENT_JOBS)
-    cursor: str | None = None
-    while True:
-        page = store.list_jobs(limit=MAX_PAGE_SIZE, cursor=cursor)
-        recent.extend(page.items)
-        cursor = page.next_cursor
-        if cursor is None:
-            return list(reversed(recent))
 
 
 def _colour(t: float) -> str:
@@ -118,7 +105,7 @@ def _model_for(store: MetadataStore, model_or_job_id: str) -> ModelRecord | str:
 def admin_ui(store: MetadataStoreDep, _token: AdminToken, model: str | None = None) -> HTMLResponse:
     """The pool, the latest merge jobs and, for `?model=mdl_...` (or `job_...`), its weights."""
     pool = checkpoints.list_pool(store, CheckpointQuery(sort="-created_at", limit=MAX_PAGE_SIZE))
-    jobs = _recent_jobs(store)
+    jobs = store.query_jobs(JobQuery(sort="-created_at", limit=RECENT_JOBS)).items
     found = _model_for(store, model) if model else None
     weights = (
         ""

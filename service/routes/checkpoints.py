@@ -1,4 +1,4 @@
-"""`POST /checkpoints`, `GET /checkpoints/{id}`, `GET /checkpoints/{id}/file`."""
+"""`POST /checkpoints`, `GET /checkpoints[/{id}]`, `GET /checkpoints/{id}/file`."""
 
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ from fastapi import APIRouter, File, Form, Response, UploadFile, status
 
 from service import checkpoints
 from service.deps import BlobStoreDep, MetadataStoreDep, SettingsDep, UserToken
-from service.schemas import CheckpointOut
+from service.listing import CheckpointQueryDep
+from service.schemas import CheckpointOut, CheckpointPage
 
 router = APIRouter(tags=["checkpoints"])
 
@@ -39,6 +40,14 @@ def upload_checkpoint(
     response.status_code = status.HTTP_201_CREATED if created else status.HTTP_200_OK
     response.headers["Location"] = f"/checkpoints/{record.id}"
     return CheckpointOut.of(record)
+
+
+@router.get("/checkpoints")
+def list_checkpoints(
+    query: CheckpointQueryDep, store: MetadataStoreDep, _token: UserToken
+) -> CheckpointPage:
+    """Registered checkpoints (the pool, theta_0s and merged ones), filtered and paginated."""
+    return CheckpointPage.of(checkpoints.list_pool(store, query))
 
 
 @router.get("/checkpoints/{checkpoint_id}")

@@ -1,4 +1,4 @@
-"""`POST /datasets`, `GET /datasets/{id}`."""
+"""`POST /datasets`, `GET /datasets[/{id}]`."""
 
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ from fastapi import APIRouter, File, Form, Response, UploadFile, status
 
 from service import datasets
 from service.deps import BlobStoreDep, MetadataStoreDep, SettingsDep, UserToken
-from service.schemas import DatasetOut
+from service.listing import DatasetQueryDep
+from service.schemas import DatasetOut, DatasetPage
 
 router = APIRouter(tags=["datasets"])
 
@@ -36,6 +37,14 @@ def upload_dataset(
     )
     response.headers["Location"] = f"/datasets/{record.id}"
     return DatasetOut.of(record)
+
+
+@router.get("/datasets")
+def list_datasets(
+    query: DatasetQueryDep, store: MetadataStoreDep, _token: UserToken
+) -> DatasetPage:
+    """Registered target recordings, optionally of one name, keyset-paginated."""
+    return DatasetPage.of(store.list_datasets(query))
 
 
 @router.get("/datasets/{dataset_id}")

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, Query, Request, Response, status
+from fastapi import APIRouter, Depends, Request, Response, status
 
 from service.deps import MetadataStoreDep, UserToken
 from service.jobs.executor import JobExecutor
 from service.jobs.schemas import MergeJobAccepted, MergeJobIn, MergeJobOut, MergeJobPage
 from service.jobs.submit import cancel_job, submit_job
-from service.stores.metadata import MAX_PAGE_SIZE
-from service.stores.records import JobStatus
+from service.listing import JobQueryDep
 
 router = APIRouter(tags=["merge jobs"])
 
@@ -39,14 +38,9 @@ def create_merge_job(
 
 
 @router.get("/merge-jobs")
-def list_merge_jobs(
-    store: MetadataStoreDep,
-    _token: UserToken,
-    status: Annotated[list[JobStatus] | None, Query()] = None,
-    limit: Annotated[int, Query(ge=1, le=MAX_PAGE_SIZE)] = 50,
-    cursor: str | None = None,
-) -> MergeJobPage:
-    page = store.list_jobs(status, limit=limit, cursor=cursor)
+def list_merge_jobs(query: JobQueryDep, store: MetadataStoreDep, _token: UserToken) -> MergeJobPage:
+    """Merge jobs, optionally only some statuses; `sort=-created_at` lists the newest first."""
+    page = store.query_jobs(query)
     return MergeJobPage(
         items=[MergeJobOut.of(job) for job in page.items], next_cursor=page.next_cursor
     )

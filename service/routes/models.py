@@ -1,4 +1,4 @@
-"""`GET /models/{id}`: a merged model with its lineage, learned weights and evaluation."""
+"""`GET /models[/{id}]`: merged models with its lineage, learned weights and evaluation."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ from fastapi import APIRouter
 from pydantic import BaseModel, Field
 
 from service.deps import MetadataStoreDep, UserToken
+from service.listing import ModelQueryDep
 from service.stores.records import ModelRecord
 
 router = APIRouter(tags=["models"])
@@ -31,6 +32,18 @@ class ModelOut(BaseModel):
     @classmethod
     def of(cls, record: ModelRecord) -> ModelOut:
         return cls(**record.model_dump(), file_url=f"/checkpoints/{record.checkpoint_id}/file")
+
+
+class ModelPage(BaseModel):
+    items: list[ModelOut]
+    next_cursor: str | None
+
+
+@router.get("/models")
+def list_models(query: ModelQueryDep, store: MetadataStoreDep, _token: UserToken) -> ModelPage:
+    """Merged models, optionally the one a job made, keyset-paginated."""
+    page = store.list_models(query)
+    return ModelPage(items=[ModelOut.of(r) for r in page.items], next_cursor=page.next_cursor)
 
 
 @router.get("/models/{model_id}")

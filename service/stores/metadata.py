@@ -21,19 +21,39 @@ from service.stores.records import (
     TokenRecord,
 )
 
-# Pool listings sort by one of these columns, descending with a leading '-'.
+# Listings sort by one of these columns, descending with a leading '-'.
 CHECKPOINT_SORT_KEYS = ("created_at", "epoch", "domain", "selection", "size")
+DATASET_SORT_KEYS = ("created_at", "name")
+MODEL_SORT_KEYS = ("created_at",)
+JOB_SORT_KEYS = ("created_at",)
 MAX_PAGE_SIZE = 200
 
 
-class CheckpointQuery(BaseModel):
+class ListQuery(BaseModel):
+    """One keyset page: `sort` is a column ('-' descends), `cursor` the previous page's."""
+
+    sort: str = "created_at"
+    limit: int = Field(default=50, ge=1, le=MAX_PAGE_SIZE)
+    cursor: str | None = None
+
+
+class CheckpointQuery(ListQuery):
     architecture: str | None = None
     domain: str | None = None
     selection: str | None = None
     theta0_sha256: str | None = None
-    sort: str = "created_at"
-    limit: int = Field(default=50, ge=1, le=MAX_PAGE_SIZE)
-    cursor: str | None = None
+
+
+class DatasetQuery(ListQuery):
+    name: str | None = None
+
+
+class ModelQuery(ListQuery):
+    job_id: str | None = None
+
+
+class JobQuery(ListQuery):
+    statuses: list[JobStatus] | None = None
 
 
 class MetadataStore(ABC):
@@ -79,6 +99,9 @@ class MetadataStore(ABC):
     def get_dataset(self, dataset_id: str) -> DatasetRecord:
         """The row, or NotFoundError with code `dataset_not_found`."""
 
+    @abstractmethod
+    def list_datasets(self, query: DatasetQuery) -> Page[DatasetRecord]: ...
+
     # merge jobs and merged models
     @abstractmethod
     def add_job(self, request: dict[str, Any]) -> MergeJobRecord:
@@ -92,11 +115,15 @@ class MetadataStore(ABC):
     def update_job(self, job_id: str, **changes: Any) -> MergeJobRecord:
         """Set the given MergeJobRecord fields (except id) and return the row."""
 
-    @abstractmethod
     def list_jobs(
         self, statuses: list[JobStatus] | None = None, limit: int = 50, cursor: str | None = None
     ) -> Page[MergeJobRecord]:
         """Jobs oldest first, optionally only those in `statuses`."""
+        return self.query_jobs(JobQuery(statuses=statuses, limit=limit, cursor=cursor))
+
+    @abstractmethod
+    def query_jobs(self, query: JobQuery) -> Page[MergeJobRecord]:
+        """Jobs in `query.sort` order (`-created_at`: newest first)."""
 
     @abstractmethod
     def add_model(self, new: NewModel) -> ModelRecord: ...
@@ -104,6 +131,9 @@ class MetadataStore(ABC):
     @abstractmethod
     def get_model(self, model_id: str) -> ModelRecord:
         """The row, or NotFoundError with code `model_not_found`."""
+
+    @abstractmethod
+    def list_models(self, query: ModelQuery) -> Page[ModelRecord]: ...
 
     # tokens
     @abstractmethod

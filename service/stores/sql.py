@@ -6,19 +6,30 @@ import base64
 import binascii
 import json
 import secrets
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from datetime import datetime
 from pathlib import Path
 from typing import Any, TypeVar
 
-from sqlalchemy import ColumnElement, Engine, create_engine, event, func, select, tuple_
+from sqlalchemy import ColumnElement, Engine, Select, create_engine, event, func, select, tuple_
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import ArgumentError, IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.errors import ConflictError, InvalidInputError, NotFoundError
-from service.stores.metadata import CHECKPOINT_SORT_KEYS, CheckpointQuery, MetadataStore
+from service.stores.metadata import (
+    CHECKPOINT_SORT_KEYS,
+    DATASET_SORT_KEYS,
+    JOB_SORT_KEYS,
+    MODEL_SORT_KEYS,
+    CheckpointQuery,
+    DatasetQuery,
+    JobQuery,
+    ListQuery,
+    MetadataStore,
+    ModelQuery,
+)
 from service.stores.orm import (
     CheckpointRow,
     DatasetRow,
@@ -37,6 +48,7 @@ from service.stores.records import (
     NewDataset,
     NewModel,
     Page,
+    RecordT,
     Role,
     TokenRecord,
 )
@@ -44,6 +56,7 @@ from service.stores.records import (
 SQLITE_BUSY_TIMEOUT_MS = 10_000
 # Nullable sort columns compare through this, so keyset cursors never meet NULL.
 NO_EPOCH = -1
+TIME_SORT_KEYS = ("created_at",)
 FOREIGN_CURSOR = "cursor is not one this service issued"
 
 
@@ -123,6 +136,14 @@ def _job_record(row: MergeJobRow) -> MergeJobRecord:
     return MergeJobRecord.model_validate(row, from_attributes=True)
 
 
+def _dataset_record(row: DatasetRow) -> DatasetRecord:
+    return DatasetRecord.model_validate(row, from_attributes=True)
+
+
+def _model_record(row: ModelRow) -> ModelRecord:
+    return ModelRecord.model_validate(row, from_attributes=True)
+
+
 class SqlMetadataStore(MetadataStore):
     def __init__(self, engine: Engine) -> None:
         self.engine = engine
@@ -175,48 +196,54 @@ class SqlMetadataStore(MetadataStore):
             return None if row is None else _checkpoint_record(row)
 
     def list_checkpoints(self, query: CheckpointQuery) -> Page[CheckpointRecord]:
-        descending = query.sort.startswith("-")
-        key = query.sort.removeprefix("-")
-        if key not in CHECKPOINT_SORT_KEYS:
-            known = ", ".join(CHECKPOINT_SORT_KEYS)
-            raise InvalidInputError(
-                f"cannot sort by '{query.sort}' (known: {known}, '-' for descending)",
-                code="invalid_sort",
-            )
-        column: ColumnElement[Any] = (
-            func.coalesce(CheckpointRow.epoch, NO_EPOCH)
-            if key == "epoch"
-            else getattr(CheckpointRow, key)
-        )
         stmt = select(CheckpointRow)
         for field in ("architecture", "domain", "selection", "theta0_sha256"):
             value = getattr(query, field)
             if value is not None:
                 stmt = stmt.where(getattr(CheckpointRow, field) == value)
+        columns: dict[str, ColumnElement[Any]] = {
+            key: getattr(CheckpointRow, key) for key in CHECKPOINT_SORT_KEYS
+        }
+        columns["epoch"] = func.coalesce(CheckpointRow.epoch, NO_EPOCH)
+        return self._page(stmt, CheckpointRow, columns, query, _checkpoint_record)
+
+    def _page(
+        self,
+        stmt: Select[_Row],
+        row_class: type[_Row],
+        columns: dict[str, ColumnElement[Any]],
+        query: ListQuery,
+        to_record: Callable[[_Row], RecordT],
+    ) -> Page[RecordT]:
+        """One keyset page of `stmt` ordered by `query.sort` (a key of `columns`), then id."""
+        descending = query.sort.startswith("-")
+        key = query.sort.removeprefix("-")
+        if key not in columns:
+            known = ", ".join(columns)
+            raise InvalidInputError(
+                f"cannot sort by '{query.sort}' (known: {known}, '-' for descending)",
+                code="invalid_sort",
+            )
+        column, row_id_column = columns[key], row_class.id
         if query.cursor is not None:
             value, row_id = _decode_cursor(query.cursor, query.sort)
-            if key == "created_at":
+            if key in TIME_SORT_KEYS:
                 value = _parse_time(value)
-            position = tuple_(column, CheckpointRow.id)
+            position = tuple_(column, row_id_column)
             stmt = stmt.where(
                 position < (value, row_id) if descending else position > (value, row_id)
             )
-        order = (
-            (column.desc(), CheckpointRow.id.desc()) if descending else (column, CheckpointRow.id)
-        )
-        stmt = stmt.order_by(*order).limit(query.limit + 1)
+        order = (column.desc(), row_id_column.desc()) if descending else (column, row_id_column)
+        paged = stmt.add_columns(column).order_by(*order).limit(query.limit + 1)
         with self._session() as session:
-            rows = list(session.scalars(stmt))
-        items = [_checkpoint_record(row) for row in rows[: query.limit]]
+            rows = list(session.execute(paged))
+            items = [to_record(row) for row, _ in rows[: query.limit]]
         next_cursor = None
         if len(rows) > query.limit:
-            last = items[-1]
-            value = getattr(last, key)
-            if key == "epoch" and value is None:
-                value = NO_EPOCH
-            if key == "created_at":
+            last_row, value = rows[query.limit - 1]
+            if isinstance(value, datetime):
                 value = value.isoformat()
-            next_cursor = _encode_cursor(query.sort, value, last.id)
+            next_cursor = _encode_cursor(query.sort, value, last_row.id)
         return Page(items=items, next_cursor=next_cursor)
 
     def delete_checkpoint(self, checkpoint_id: str) -> CheckpointRecord:
@@ -254,12 +281,19 @@ class SqlMetadataStore(MetadataStore):
         row = DatasetRow(id=new_id("ds_"), created_at=utcnow(), **new.model_dump())
         with self._session() as session:
             session.add(row)
-        return DatasetRecord.model_validate(row, from_attributes=True)
+        return _dataset_record(row)
 
     def get_dataset(self, dataset_id: str) -> DatasetRecord:
         with self._session() as session:
             row = _existing(session, DatasetRow, dataset_id)
-            return DatasetRecord.model_validate(row, from_attributes=True)
+            return _dataset_record(row)
+
+    def list_datasets(self, query: DatasetQuery) -> Page[DatasetRecord]:
+        stmt = select(DatasetRow)
+        if query.name is not None:
+            stmt = stmt.where(DatasetRow.name == query.name)
+        columns = {key: getattr(DatasetRow, key) for key in DATASET_SORT_KEYS}
+        return self._page(stmt, DatasetRow, columns, query, _dataset_record)
 
     # merge jobs and merged models
     def add_job(self, request: dict[str, Any]) -> MergeJobRecord:
@@ -292,36 +326,30 @@ class SqlMetadataStore(MetadataStore):
             session.flush()
             return _job_record(row)
 
-    def list_jobs(
-        self, statuses: list[JobStatus] | None = None, limit: int = 50, cursor: str | None = None
-    ) -> Page[MergeJobRecord]:
+    def query_jobs(self, query: JobQuery) -> Page[MergeJobRecord]:
         stmt = select(MergeJobRow)
-        if statuses:
-            stmt = stmt.where(MergeJobRow.status.in_([s.value for s in statuses]))
-        if cursor is not None:
-            value, row_id = _decode_cursor(cursor, "created_at")
-            position = tuple_(MergeJobRow.created_at, MergeJobRow.id)
-            stmt = stmt.where(position > (_parse_time(value), row_id))
-        stmt = stmt.order_by(MergeJobRow.created_at, MergeJobRow.id).limit(limit + 1)
-        with self._session() as session:
-            rows = list(session.scalars(stmt))
-        items = [_job_record(row) for row in rows[:limit]]
-        next_cursor = None
-        if len(rows) > limit:
-            last = items[-1]
-            next_cursor = _encode_cursor("created_at", last.created_at.isoformat(), last.id)
-        return Page(items=items, next_cursor=next_cursor)
+        if query.statuses:
+            stmt = stmt.where(MergeJobRow.status.in_([s.value for s in query.statuses]))
+        columns = {key: getattr(MergeJobRow, key) for key in JOB_SORT_KEYS}
+        return self._page(stmt, MergeJobRow, columns, query, _job_record)
 
     def add_model(self, new: NewModel) -> ModelRecord:
         row = ModelRow(id=new_id("mdl_"), created_at=utcnow(), **new.model_dump())
         with self._session() as session:
             session.add(row)
-        return ModelRecord.model_validate(row, from_attributes=True)
+        return _model_record(row)
 
     def get_model(self, model_id: str) -> ModelRecord:
         with self._session() as session:
             row = _existing(session, ModelRow, model_id)
-            return ModelRecord.model_validate(row, from_attributes=True)
+            return _model_record(row)
+
+    def list_models(self, query: ModelQuery) -> Page[ModelRecord]:
+        stmt = select(ModelRow)
+        if query.job_id is not None:
+            stmt = stmt.where(ModelRow.job_id == query.job_id)
+        columns = {key: getattr(ModelRow, key) for key in MODEL_SORT_KEYS}
+        return self._page(stmt, ModelRow, columns, query, _model_record)
 
     # tokens
     def add_token(self, name: str, role: Role, secret_sha256: str) -> TokenRecord:

@@ -316,13 +316,33 @@ def test_progress_is_reported_and_cancel_stops_between_steps(theta0, pool, split
     assert len(steps) == 2
 
 
-def test_task_arithmetic_grid_runs_from_one_to_one_over_pool(theta0, pool, splits: Splits):
+def test_task_arithmetic_grid_runs_from_one_past_one_over_pool_to_zero(
+    theta0, pool, splits: Splits
+):
     result = run_merge("task_arithmetic", theta0, pool, *splits, {"grid_size": 4})
     scales = [entry["lambda"] for entry in result.history]
-    assert scales[0] == 1.0 and math.isclose(scales[-1], 1 / len(pool))
+    assert scales[0] == 1.0 and math.isclose(scales[-2], 1 / (8 * len(pool)))
+    assert scales[-1] == 0.0 and scales == sorted(scales, reverse=True)
     chosen = result.lineage["selected"]
     assert chosen["lambda"] in scales
     assert chosen["val_ade"] == min(entry["val_ade"] for entry in result.history)
+
+
+@pytest.mark.parametrize("method", ["task_arithmetic", "ties"])
+def test_closed_form_merges_choose_theta0_when_every_task_vector_hurts(
+    method: str, theta0, splits: Splits
+):
+    # Far-off members: any non-zero scale of their task vectors ruins the planner.
+    members = [member(theta0, noisy_state(theta0, 50.0, seed=s), f"src{s}") for s in range(3)]
+    result = run_merge(method, theta0, members, *splits)
+    assert result.lineage["selected"]["lambda"] == 0.0
+    for name, tensor in theta0.state.items():
+        torch.testing.assert_close(result.state[name], tensor, rtol=0, atol=0)
+
+
+def test_ties_default_grid_halves_from_four_to_an_eighth_then_zero(theta0, pool, splits):
+    result = run_merge("ties", theta0, pool, *splits)
+    assert [entry["lambda"] for entry in result.history] == [4, 2, 1, 0.5, 0.25, 0.125, 0]
 
 
 def test_registry_declares_methods_and_checks_parameters(theta0, pool, splits: Splits):

@@ -63,8 +63,12 @@ class ClosedFormMerge(MergeMethod):
 
 
 def log_grid(high: float, low: float, size: int) -> list[float]:
-    """`size` values from `high` down to `low`, evenly spaced in log scale, no repeats."""
+    """`size` values from `high` down to `low`, evenly spaced in log scale, then 0.
+
+    Zero (theta_0 itself) closes every grid: when the pool's task vectors only hurt on
+    the target, the choice can say so instead of stopping at the smallest scale tried.
+    """
     if size == 1 or high == low:
-        return [high]
+        return [high, 0.0]
     ratio = (low / high) ** (1.0 / (size - 1))
-    return [high * ratio**i for i in range(size)]
+    return [*(high * ratio**i for i in range(size)), 0.0]

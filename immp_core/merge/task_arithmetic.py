@@ -1,7 +1,8 @@
 """Task arithmetic: theta_0 + lambda * sum_i tau_i, lambda chosen on target validation.
 
 The sum grows with the pool, so the default candidates run on a log grid from 1 down to
-1 / |P| (where the merge equals averaging).
+1 / (8 |P|), past 1 / |P| (where the merge equals averaging), then 0 (theta_0 itself):
+a choice that lands on either end of the grid is then a finding, not the grid's edge.
 """
 
 from __future__ import annotations
@@ -13,6 +14,9 @@ import torch
 from immp_core.merge.closed_form import ClosedFormMerge, log_grid
 from immp_core.merge.registry import MethodParameter, register
 
+# The default grid reaches this many times below the averaging scale 1 / |P|.
+BELOW_AVERAGE = 8
+
 
 def summed_task_vector(tau: torch.Tensor, params: dict[str, Any]) -> torch.Tensor:
     return tau.sum(dim=0)
@@ -21,7 +25,7 @@ def summed_task_vector(tau: torch.Tensor, params: dict[str, Any]) -> torch.Tenso
 def sum_scales(pool_size: int, params: dict[str, Any]) -> list[float]:
     if params["lambdas"] is not None:
         return list(params["lambdas"])
-    return log_grid(1.0, 1.0 / pool_size, params["grid_size"])
+    return log_grid(1.0, 1.0 / (BELOW_AVERAGE * pool_size), params["grid_size"])
 
 
 register(
@@ -34,10 +38,12 @@ register(
                 "lambdas",
                 "floats",
                 None,
-                "lambda candidates (default: log grid from 1 down to 1/|P|)",
+                "lambda candidates (default: log grid from 1 down to 1/(8|P|), then 0)",
                 optional=True,
             ),
-            MethodParameter("grid_size", "int", 8, "points of the default log grid", minimum=1),
+            MethodParameter(
+                "grid_size", "int", 12, "points of the default log grid (0 comes on top)", minimum=1
+            ),
         ),
         combine=summed_task_vector,
         lambdas=sum_scales,

@@ -6,6 +6,7 @@ over the members whose trimmed value is non-zero and carries that sign ("disjoin
 mean"). The result is a mean, not a sum, so lambda candidates sit around 1 (TIES's own
 recommendation when no validation data is at hand) rather than on task arithmetic's grid:
 with k = 1 and no sign conflict, TIES at lambda equals task arithmetic at lambda / |P|.
+The default candidates halve from 4 down to 1/8, then 0 (theta_0 itself).
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ def ties_task_vector(tau: torch.Tensor, params: dict[str, Any]) -> torch.Tensor:
 def ties_scales(pool_size: int, params: dict[str, Any]) -> list[float]:
     if params["lambdas"] is not None:
         return list(params["lambdas"])
-    return log_grid(4.0, 0.25, params["grid_size"])
+    return log_grid(4.0, 0.125, params["grid_size"])
 
 
 register(
@@ -55,10 +56,12 @@ register(
                 "lambdas",
                 "floats",
                 None,
-                "lambda candidates (default: log grid from 4 down to 1/4)",
+                "lambda candidates (default: log grid from 4 down to 1/8, then 0)",
                 optional=True,
             ),
-            MethodParameter("grid_size", "int", 9, "points of the default log grid", minimum=1),
+            MethodParameter(
+                "grid_size", "int", 6, "points of the default log grid (0 comes on top)", minimum=1
+            ),
         ),
         combine=ties_task_vector,
         lambdas=ties_scales,

@@ -64,7 +64,13 @@ def register_model(data_dir: Path) -> tuple[str, str, Checkpoint]:
         data = checkpoint_to_bytes(ckpt)
         header_json = json.dumps(checkpoint_metadata(read_header(data)))
         record, _ = register_checkpoint(
-            store, blobs, data, header_json, filename=None, max_bytes=settings.max_upload_bytes
+            store,
+            blobs,
+            data,
+            header_json,
+            filename=None,
+            max_bytes=settings.max_upload_bytes,
+            limits=settings.model_limits,
         )
         records.append(record)
     model = store.add_model(

@@ -35,6 +35,7 @@ from safetensors.torch import load as safetensors_load
 
 from immp_core.errors import CheckpointError, ImmpError
 from immp_core.models.base import Planner
+from immp_core.models.limits import ModelLimits, check_size
 from immp_core.models.registry import architecture_class
 
 FORMAT_VERSION = "1"
@@ -70,6 +71,7 @@ _ITEM_SIZES = {
 _SHA256 = re.compile(r"[0-9a-f]{64}")
 # A header is a few kB; a larger one means a corrupt length prefix, not a checkpoint.
 MAX_HEADER_BYTES = 16 * 1024 * 1024
+DEFAULT_LIMITS = ModelLimits()
 
 
 @dataclass(frozen=True)
@@ -199,11 +201,14 @@ def read_header(source: str | Path | bytes) -> CheckpointHeader:
     return _validate(_read_source(source))[1]
 
 
-def inspect_checkpoint_bytes(data: bytes, max_bytes: int) -> CheckpointHeader:
-    """Validate an uploaded checkpoint before anything is stored; refuse more than `max_bytes`."""
+def inspect_checkpoint_bytes(
+    data: bytes, max_bytes: int, limits: ModelLimits = DEFAULT_LIMITS
+) -> CheckpointHeader:
+    """Validate an uploaded checkpoint before anything is stored; refuse more than `max_bytes`
+    and a header config larger than `limits` (checked before any module is built)."""
     if len(data) > max_bytes:
         raise CheckpointError(f"checkpoint is {len(data)} bytes, more than the limit {max_bytes}")
-    return _validate(data)[1]
+    return _validate(data, limits)[1]
 
 
 def _dtype_name(dtype: torch.dtype) -> str:
@@ -241,6 +246,8 @@ def _parse_layout(data: bytes) -> tuple[dict[str, str], dict[str, tuple[str, tup
         header = json.loads(data[8 : 8 + header_len].decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise _not_safetensors(data, f"safetensors header is not valid JSON: {exc}") from exc
+    except RecursionError:
+        raise CheckpointError("safetensors header nests JSON too deeply") from None
     if not isinstance(header, dict):
         raise CheckpointError("safetensors header is not a JSON object")
     metadata = header.pop("__metadata__", None)
@@ -280,7 +287,8 @@ def _not_safetensors(data: bytes, reason: str) -> CheckpointError:
     if data[:4] == b"PK\x03\x04" or data[:1] == b"\x80":
         return CheckpointError(
             "this is a pickle / torch.save file; only safetensors checkpoints are accepted "
-            "(pickles can run code when loaded)"
+            "(pickles can run code when loaded)",
+            code="pickle_refused",
         )
     return CheckpointError(reason)
 
@@ -305,7 +313,9 @@ def _tensor_entry(name: str, entry: Any) -> tuple[str, tuple[int, ...], tuple[in
     return dtype, tuple(shape), (offsets[0], offsets[1])
 
 
-def _validate(data: bytes) -> tuple[Checkpoint, CheckpointHeader]:
+def _validate(
+    data: bytes, limits: ModelLimits = DEFAULT_LIMITS
+) -> tuple[Checkpoint, CheckpointHeader]:
     metadata, tensors = _parse_layout(data)
     missing = [key for key in HEADER_KEYS if key not in metadata]
     if missing:
@@ -318,7 +328,7 @@ def _validate(data: bytes) -> tuple[Checkpoint, CheckpointHeader]:
     architecture = metadata["architecture"]
     config = _json_object(metadata["config"], "config")
     meta = _parse_meta(_json_object(metadata["meta"], "meta"))
-    expected = _expected_tensors(architecture, config, meta.component)
+    expected = _expected_tensors(architecture, config, meta.component, limits)
     _compare_tensors(tensors, expected)
     try:
         state = safetensors_load(data)
@@ -344,6 +354,8 @@ def _json_object(text: str, key: str) -> dict[str, Any]:
         value = json.loads(text)
     except json.JSONDecodeError as exc:
         raise CheckpointError(f"header '{key}' is not valid JSON: {exc}") from exc
+    except RecursionError:
+        raise CheckpointError(f"header '{key}' nests JSON too deeply") from None
     if not isinstance(value, dict):
         raise CheckpointError(f"header '{key}' is not a JSON object")
     return value
@@ -388,7 +400,7 @@ def _parse_meta(raw: dict[str, Any]) -> CheckpointMeta:
 
 
 def _expected_tensors(
-    architecture: str, config: dict[str, Any], component: str
+    architecture: str, config: dict[str, Any], component: str, limits: ModelLimits
 ) -> dict[str, tuple[str, tuple[int, ...]]]:
     """Names, dtypes and shapes of the model the header describes, built without memory."""
     try:
@@ -401,6 +413,7 @@ def _expected_tensors(
         )
     try:
         cfg = cls.config_class(**config)
+        check_size(cfg, limits)
         # On the meta device nothing is allocated, so a hostile config cannot exhaust memory.
         with torch.device("meta"):
             model = cls(cfg)

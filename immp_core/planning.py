@@ -1,7 +1,8 @@
 """Planning in the world frame: scenes of world-frame histories in, world-frame plans out.
 
 A scene is the ego's last 8 positions and its neighbours' last 8 positions, oldest first,
-0.4 s apart, in any fixed world frame. A missing point is `None` (or NaN coordinates).
+0.4 s apart, in any fixed world frame. A missing point is `None` (or NaN coordinates); a
+coordinate is a number (not a boolean) within +-MAX_COORDINATE metres.
 Each scene is moved into its ego frame exactly as training samples are (`ego_frame`:
 origin at the last observed ego point, +x along the observed heading), planned there,
 and the 12 planned points are mapped back with `to_world`.
@@ -16,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from immp_core import OBS_STEPS, PRED_STEPS
+from immp_core import MAX_COORDINATE, OBS_STEPS, PRED_STEPS
 from immp_core.data.batch import Batch
 from immp_core.data.samples import MIN_EGO_OBSERVED, ego_frame, to_local, to_world
 from immp_core.errors import ImmpError
@@ -55,14 +56,19 @@ def history_array(history: Sequence[Point], where: str) -> tuple[np.ndarray, np.
             continue
         if x is None or y is None:
             raise SceneError(f"{where}[{step}]: x and y must both be numbers or both be null")
+        if isinstance(x, bool) or isinstance(y, bool):
+            raise SceneError(f"{where}[{step}]: coordinates must be numbers, not booleans")
         try:
             xf, yf = float(x), float(y)
         except (TypeError, ValueError) as exc:
             raise SceneError(f"{where}[{step}]: coordinates must be numbers") from exc
         if math.isnan(xf) and math.isnan(yf):
             continue
-        if not (math.isfinite(xf) and math.isfinite(yf)):
-            raise SceneError(f"{where}[{step}]: coordinates must be finite numbers")
+        if not (abs(xf) <= MAX_COORDINATE and abs(yf) <= MAX_COORDINATE):
+            raise SceneError(
+                f"{where}[{step}]: coordinates must be finite and within "
+                f"+-{MAX_COORDINATE:g} m, got [{xf!r}, {yf!r}]"
+            )
         points[step] = (xf, yf)
         mask[step] = True
     return points, mask
@@ -117,4 +123,9 @@ def plan_world(model: Planner, scenes: Sequence[Scene]) -> np.ndarray:
             local = model(batch).double().numpy()
     finally:
         model.train(was_training)
-    return to_world(local, origin, heading)
+    plans = to_world(local, origin, heading)
+    # Bounded inputs keep float32 finite; a model that still overflows must not answer null.
+    bad = ~np.isfinite(plans).all(axis=(1, 2))
+    if bad.any():
+        raise SceneError(f"scenes[{int(np.argmax(bad))}]: the model's plan is not finite")
+    return plans

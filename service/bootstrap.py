@@ -75,7 +75,7 @@ def build_quick_pool(pool_dir: Path) -> None:
 
 
 def register_pool(
-    store: MetadataStore, blobs: BlobStore, pool_dir: Path, max_bytes: int
+    store: MetadataStore, blobs: BlobStore, pool_dir: Path, settings: Settings
 ) -> tuple[int, int]:
     """Register every file of a pool directory; (newly registered, already known)."""
     new = known = 0
@@ -83,7 +83,13 @@ def register_pool(
         data = path.read_bytes()
         metadata = json.dumps(checkpoint_metadata(read_header(data)))
         _, created = register_checkpoint(
-            store, blobs, data, metadata, filename=path.name, max_bytes=max_bytes
+            store,
+            blobs,
+            data,
+            metadata,
+            filename=path.name,
+            max_bytes=settings.max_upload_bytes,
+            limits=settings.model_limits,
         )
         new, known = new + created, known + (not created)
     return new, known
@@ -122,7 +128,7 @@ def quickstart(args: argparse.Namespace) -> int:
         build_quick_pool(pool_dir)
     store = metadata_store_for_url(settings.db_url)
     blobs = blob_store_for_url(settings.blobs_url)
-    new, known = register_pool(store, blobs, pool_dir, settings.max_upload_bytes)
+    new, known = register_pool(store, blobs, pool_dir, settings)
     token = admin_token(store, settings.data_dir)
     url = f"http://{args.host}:{args.port}"
     print(

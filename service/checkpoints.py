@@ -9,6 +9,7 @@ from typing import Any
 from pydantic import ValidationError
 
 from immp_core.checkpoints import CheckpointHeader, inspect_checkpoint_bytes
+from immp_core.models.limits import ModelLimits
 from immp_core.models.registry import architectures
 from service.errors import InvalidInputError, PayloadTooLargeError
 from service.names import check_filename
@@ -17,8 +18,6 @@ from service.stores.blobs import BlobStore
 from service.stores.metadata import MAX_PAGE_SIZE, CheckpointQuery, MetadataStore
 from service.stores.records import CheckpointRecord, NewCheckpoint, Page
 
-# First bytes of pickle protocol 2+ streams and of torch.save's zip container.
-PICKLE_MAGICS = (b"\x80\x02", b"\x80\x03", b"\x80\x04", b"\x80\x05", b"PK\x03\x04")
 METRIC_TOLERANCE = 1e-9
 
 
@@ -27,6 +26,8 @@ def parse_metadata(text: str) -> CheckpointMetadata:
         raw = json.loads(text)
     except json.JSONDecodeError as exc:
         raise InvalidInputError(f"metadata is not JSON: {exc}", code="invalid_metadata") from exc
+    except RecursionError:
+        raise InvalidInputError("metadata nests JSON too deeply", code="invalid_metadata") from None
     if not isinstance(raw, dict):
         raise InvalidInputError("metadata must be a JSON object", code="invalid_metadata")
     try:
@@ -126,18 +127,15 @@ def register_checkpoint(
     *,
     filename: str | None,
     max_bytes: int,
+    limits: ModelLimits,
 ) -> tuple[CheckpointRecord, bool]:
     """Register an uploaded checkpoint; the flag is False when the same bytes were known."""
     check_filename(filename)
     claimed = parse_metadata(metadata_text)
     if len(data) > max_bytes:
         raise PayloadTooLargeError(f"checkpoint is {len(data)} bytes, the limit is {max_bytes}")
-    if data.startswith(PICKLE_MAGICS):
-        raise InvalidInputError(
-            "this is a pickle / torch.save file; only .safetensors checkpoints are accepted",
-            code="pickle_refused",
-        )
-    header = inspect_checkpoint_bytes(data, max_bytes)
+    # The file is parsed, never sniffed: a valid header length can start with pickle's bytes.
+    header = inspect_checkpoint_bytes(data, max_bytes, limits)
     wrong = _disagreements(claimed, header)
     if wrong:
         raise InvalidInputError(

@@ -9,6 +9,10 @@ from starlette.routing import BaseRoute
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 UNMATCHED_ROUTE = "<unmatched>"
+# Methods are labels as sent; any other (made-up) method shares one label, so a client
+# cannot grow the series without bound.
+KNOWN_METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"})
+OTHER_METHOD = "OTHER"
 
 
 class RequestMetrics:
@@ -59,6 +63,6 @@ class MetricsMiddleware:
                 if isinstance(route, BaseRoute) and hasattr(route, "path")
                 else (UNMATCHED_ROUTE)
             )
-            method = scope["method"]
+            method = scope["method"] if scope["method"] in KNOWN_METHODS else OTHER_METHOD
             self.metrics.requests.labels(method, label, str(status)).inc()
             self.metrics.latency.labels(method, label).observe(time.perf_counter() - start)

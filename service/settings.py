@@ -10,6 +10,7 @@ from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 from sqlalchemy.engine import make_url
 
+from immp_core.models.limits import ModelLimits
 from service.errors import InsecureSettingsError
 
 # Secrets that ship in examples and compose files; production must replace them.
@@ -37,6 +38,9 @@ class Settings(BaseSettings):
     database_url: str | None = None
     blob_url: str | None = None
     max_upload_bytes: int = Field(default=64 * 1024 * 1024, gt=0)
+    # The largest backbone a checkpoint's config may describe, checked before it is built.
+    max_model_width: int = Field(default=ModelLimits.max_width, gt=0)
+    max_model_depth: int = Field(default=ModelLimits.max_depth, gt=0)
     mode: Mode = Mode.DEV
     # An admin token accepted from the environment (compose files, first boot); stored hashed.
     bootstrap_admin_token: SecretStr | None = None
@@ -60,6 +64,10 @@ class Settings(BaseSettings):
     def blobs_url(self) -> str:
         assert self.blob_url is not None  # filled by the validator
         return self.blob_url
+
+    @property
+    def model_limits(self) -> ModelLimits:
+        return ModelLimits(max_width=self.max_model_width, max_depth=self.max_model_depth)
 
     @property
     def upgrade_command(self) -> str:

@@ -24,6 +24,7 @@ heads: theta_0 plans exactly like the constant-velocity baseline.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 from torch import nn
@@ -34,6 +35,7 @@ from immp_core.errors import UnknownNameError
 from immp_core.losses import check_imitation_loss, chomp_collision_cost, imitation_loss
 from immp_core.models.base import ModuleGroup, Planner
 from immp_core.models.layers import MaskedHistoryEncoder, constant_velocity, zero_linear
+from immp_core.models.limits import non_negative_float, positive_int
 from immp_core.models.registry import register
 
 
@@ -48,7 +50,16 @@ class DippConfig:
     # "displacement" (mean L2, the training form of ADE) or "mse"; plan and prediction.
     imitation_loss: str = "displacement"
 
+    width_fields: ClassVar[tuple[str, ...]] = ("hidden", "feedforward")
+    depth_fields: ClassVar[tuple[str, ...]] = ("layers",)
+
     def __post_init__(self) -> None:
+        for name in ("hidden", "heads", "layers", "feedforward"):
+            positive_int(name, getattr(self, name))
+        if self.hidden % self.heads:
+            raise ValueError(f"config 'heads' ({self.heads}) must divide 'hidden' ({self.hidden})")
+        non_negative_float("collision_weight", self.collision_weight)
+        non_negative_float("prediction_weight", self.prediction_weight)
         check_imitation_loss(self.imitation_loss)
 
 
@@ -79,14 +90,16 @@ class Dipp(Planner):
         self.ego_encoder = MaskedHistoryEncoder(config.hidden)
         self.agent_encoder = MaskedHistoryEncoder(config.hidden)
         layer = nn.TransformerEncoderLayer(
-            config.hidden, config.heads, config.feedforward, dropout=0.0, batch_first=True,
+            config.hidden,
+            config.heads,
+            config.feedforward,
+            dropout=0.0,
+            batch_first=True,
             norm_first=True,
         )
         # Nested tensors are a fast path for inference only; leaving them off keeps
         # training and evaluation on the same code path.
-        self.interaction = nn.TransformerEncoder(
-            layer, config.layers, enable_nested_tensor=False
-        )
+        self.interaction = nn.TransformerEncoder(layer, config.layers, enable_nested_tensor=False)
         self.plan_decoder = _decoder(config.hidden)
         self.prediction_decoder = _decoder(config.hidden)
 

@@ -22,6 +22,7 @@ has to learn the deviations from it.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 from torch import nn
@@ -40,6 +41,7 @@ from immp_core.models.layers import (
     last_velocity,
     zero_linear,
 )
+from immp_core.models.limits import non_negative_float, positive_int
 from immp_core.models.registry import register
 
 
@@ -50,7 +52,12 @@ class GameTheoreticConfig:
     # "displacement" (mean L2, the training form of ADE) or "mse" (the reference's).
     imitation_loss: str = "displacement"
 
+    width_fields: ClassVar[tuple[str, ...]] = ("hidden",)
+    depth_fields: ClassVar[tuple[str, ...]] = ()
+
     def __post_init__(self) -> None:
+        positive_int("hidden", self.hidden)
+        non_negative_float("collision_weight", self.collision_weight)
         check_imitation_loss(self.imitation_loss)
 
 

@@ -36,6 +36,7 @@ def upload_checkpoint(
         metadata,
         filename=file.filename,
         max_bytes=settings.max_upload_bytes,
+        limits=settings.model_limits,
     )
     response.status_code = status.HTTP_201_CREATED if created else status.HTTP_200_OK
     response.headers["Location"] = f"/checkpoints/{record.id}"

@@ -5,9 +5,9 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Request
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, StrictFloat
 
-from immp_core import OBS_STEPS
+from immp_core import MAX_COORDINATE, OBS_STEPS
 from immp_core.planning import Scene
 from service import planning
 from service.deps import BlobStoreDep, MetadataStoreDep, UserToken
@@ -17,8 +17,9 @@ MAX_NEIGHBORS = 64
 
 router = APIRouter(tags=["plan"])
 
-# [x, y] in metres, or null for a missing point.
-Point = Annotated[list[float], Field(min_length=2, max_length=2)] | None
+# [x, y] in metres, or null for a missing point; booleans are not numbers here.
+Coordinate = Annotated[StrictFloat, Field(ge=-MAX_COORDINATE, le=MAX_COORDINATE)]
+Point = Annotated[list[Coordinate], Field(min_length=2, max_length=2)] | None
 History = Annotated[list[Point], Field(min_length=OBS_STEPS, max_length=OBS_STEPS)]
 
 

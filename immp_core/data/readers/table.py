@@ -4,6 +4,7 @@ Columns may come in any order. Any other column is rejected rather than ignored,
 misspelt `role` cannot silently turn every agent into a human. Header names are exact
 (lower case). `role` is `robot` or `human`; without the column every agent is human.
 Frames are integers (integral floats such as `12.0` are accepted); t = frame / fps.
+Coordinates are metres within +-MAX_COORDINATE.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from immp_core import MAX_COORDINATE
 from immp_core.data.readers.parsing import Rows, csv_fields, load_text
 from immp_core.data.tracks import Tracks
 from immp_core.errors import DataFormatError
@@ -32,6 +34,13 @@ def read_table(source: str | Path | bytes, fps: float, name: str) -> Tracks:
     columns = _check_header(header, header_line, name)
     rows = Rows.build(numbered[1:], columns, name)
     values = rows.convert({"frame": "int", "agent_id": "int", "x": "float", "y": "float"})
+    for column in ("x", "y"):
+        far = np.abs(values[column]) > MAX_COORDINATE
+        if far.any():
+            row = int(np.argmax(far))
+            raise rows.error(
+                row, column, f"coordinate {values[column][row]!r} is beyond +-{MAX_COORDINATE:g} m"
+            )
     rows.check_unique("frame", values["frame"], "agent_id", values["agent_id"])
     robot_ids: frozenset[int] = frozenset()
     if ROLE_COLUMN in columns:

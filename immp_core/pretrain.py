@@ -80,23 +80,10 @@ def pretrain_domain(
     `max_train_samples` trains on a seeded random subset (quick runs). Returns the files
     written, theta_0 first.
     """
-    if domain not in domain_names():
-        raise UnknownNameError(f"unknown domain '{domain}' (known: {', '.join(domain_names())})")
-    train = load_split(domain, "train")
-    if max_train_samples is not None:
-        if max_train_samples < 1:
-            raise InvalidParameterError(
-                f"max_train_samples must be at least 1, not {max_train_samples}"
-            )
-        if max_train_samples < len(train):
-            picker = np.random.default_rng([seed, 1])
-            train = train.subset(
-                np.sort(picker.choice(len(train), max_train_samples, replace=False))
-            )
     return pretrain_on_samples(
         architecture,
         domain,
-        train,
+        source_train_samples(domain, max_train_samples, seed),
         load_split(domain, "val"),
         out_dir,
         epochs=epochs,
@@ -109,6 +96,23 @@ def pretrain_domain(
         stage_epochs=stage_epochs,
         lr=lr,
     )
+
+
+def source_train_samples(domain: str, max_train_samples: int | None, seed: int) -> SampleSet:
+    """What pre-merging trains `domain` on: its train split, or a seeded subset of it."""
+    if domain not in domain_names():
+        raise UnknownNameError(f"unknown domain '{domain}' (known: {', '.join(domain_names())})")
+    train = load_split(domain, "train")
+    if max_train_samples is None:
+        return train
+    if max_train_samples < 1:
+        raise InvalidParameterError(
+            f"max_train_samples must be at least 1, not {max_train_samples}"
+        )
+    if max_train_samples >= len(train):
+        return train
+    picker = np.random.default_rng([seed, 1])
+    return train.subset(np.sort(picker.choice(len(train), max_train_samples, replace=False)))
 
 
 def pretrain_sources(

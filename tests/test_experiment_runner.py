@@ -1,17 +1,20 @@
-"""The experiment runner's pool handling: a pool made under another config is never reused."""
+"""The experiment runner: pool handling, and what each method trains and selects on."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
+from immp_core.data.domains import load_split
 from immp_core.errors import IncompatibleCheckpointsError
-from immp_core.experiment.budget import Budget
+from immp_core.experiment.budget import POOL_SEED, Budget
 from immp_core.experiment.runner import build_pool
+from immp_core.experiment.training_baselines import generalization_samples
 from immp_core.pool import THETA0_FILE, write_theta0
-from immp_core.pretrain import initial_checkpoint
+from immp_core.pretrain import initial_checkpoint, source_train_samples
 
 
 def test_pool_built_under_another_config_is_refused(tmp_path: Path) -> None:
@@ -20,3 +23,17 @@ def test_pool_built_under_another_config_is_refused(tmp_path: Path) -> None:
     with pytest.raises(IncompatibleCheckpointsError, match="same architecture, config and seed"):
         build_pool("dipp", "thor", tmp_path, Budget(), torch.device("cpu"), config=None)
     assert (tmp_path / THETA0_FILE).read_bytes() == before
+
+
+def test_domain_generalization_trains_on_the_samples_the_pool_trained_on() -> None:
+    sources = ["thor", "ethucy-wo-eth"]
+    budget = Budget(max_source_samples=40)
+    train, val = generalization_samples(sources, budget)
+    # Each source's block is exactly the subset pre-merging trained that source on.
+    assert len(train) == 40 * len(sources)
+    for index, domain in enumerate(sources):
+        pooled = source_train_samples(domain, budget.max_source_samples, POOL_SEED)
+        block = train.subset(np.arange(40 * index, 40 * (index + 1)))
+        np.testing.assert_array_equal(block.ego_past, pooled.ego_past)
+        np.testing.assert_array_equal(block.ego_future, pooled.ego_future)
+    assert len(val) == sum(len(load_split(domain, "val")) for domain in sources)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+# The pool is built once per target under this seed: theta_0 and each source's subset.
+POOL_SEED = 0
 POOL_COMPOSITIONS = ("best_ade", "all_metrics", "all_metrics_epochs")
 GRANULARITIES = ("model", "module", "parameter")
 
@@ -16,7 +18,6 @@ class Budget:
     interval: int = 2  # every interval-th epoch joins the pool
     max_source_samples: int = 3000  # seeded subset of each source's train split
     target_epochs: int = 30  # target-only training (best epoch on target val kept)
-    dg_max_samples: int = 6000  # domain generalisation: all sources' train, capped
     merge_epochs: int = 40  # learned-merge weight epochs (early stopping on target val)
     # Our targets give 10-30 steps per epoch; at the paper's 1e-3 the weights moved only
     # 0.01-0.03 in 5 epochs on THÖR (measured), so the merge weights learn at 1e-2 (the

@@ -22,7 +22,7 @@ from immp_core.data.domains import load_domain, sources_for
 from immp_core.device import resolve_device
 from immp_core.evaluate import PlanFunction, evaluate
 from immp_core.experiment import training_baselines
-from immp_core.experiment.budget import Budget
+from immp_core.experiment.budget import POOL_SEED, Budget
 from immp_core.merge import run_merge
 from immp_core.merge.ensemble import ensemble_avg, ensemble_wta
 from immp_core.models.base import Planner
@@ -86,7 +86,7 @@ def build_pool(
     reused: its theta_0 differs from the one this experiment would start from.
     """
     start = time.perf_counter()
-    write_theta0(pool_dir, initial_checkpoint(architecture, config, seed=0))
+    write_theta0(pool_dir, initial_checkpoint(architecture, config, seed=POOL_SEED))
     held = {entry["domain"] for entry in read_manifest(pool_dir)["entries"]}
     for source in sources_for(target):
         if source in held:
@@ -97,7 +97,7 @@ def build_pool(
             pool_dir,
             epochs=budget.pretrain_epochs,
             interval=budget.interval,
-            seed=0,
+            seed=POOL_SEED,
             config=config,
             batch_size=budget.batch_size,
             max_train_samples=budget.max_source_samples,

@@ -3,9 +3,10 @@
 All three start from the pool's theta_0 (the same initial weights the sources used) and
 keep their best epoch on a validation split:
 - Target only trains on the target train split, selected on target val.
-- Domain Generalization trains on the union of the sources' train splits (a seeded subset
-  of `dg_max_samples`) and is selected on the union of their val splits; it never sees
-  the target.
+- Domain Generalization trains on the union of the very samples the pool's sources
+  trained on (each source's seeded subset of `max_source_samples`, drawn under the
+  pool's seed) for as many epochs, and is selected on the union of their val splits (the
+  pool's members are selected on those); it never sees the target.
 - Domain Adaptation fine-tunes the DG model on the target train split, selected on
   target val.
 """
@@ -15,17 +16,16 @@ from __future__ import annotations
 import tempfile
 from collections.abc import Sequence
 
-import numpy as np
 import torch
 
 from immp_core.checkpoints import Checkpoint
 from immp_core.data.domains import load_split
 from immp_core.data.samples import SampleSet, concat
-from immp_core.experiment.budget import Budget
+from immp_core.experiment.budget import POOL_SEED, Budget
 from immp_core.merge.finetune import finetune
 from immp_core.models.base import Planner
 from immp_core.pool import load_pool
-from immp_core.pretrain import pretrain_on_samples
+from immp_core.pretrain import pretrain_on_samples, source_train_samples
 
 
 def _trained_from_theta0(
@@ -80,13 +80,10 @@ def target_only(
     )
 
 
-def source_union(sources: Sequence[str], split: str, cap: int, seed: int) -> SampleSet:
-    """All sources' samples of one split, a seeded subset of at most `cap`."""
-    union = concat([load_split(domain, split) for domain in sources])
-    if len(union) <= cap:
-        return union
-    picker = np.random.default_rng([seed, 3])
-    return union.subset(np.sort(picker.choice(len(union), cap, replace=False)))
+def generalization_samples(sources: Sequence[str], budget: Budget) -> tuple[SampleSet, SampleSet]:
+    """Domain Generalization's train and val sets: the pool's source samples, pooled."""
+    train = concat([source_train_samples(d, budget.max_source_samples, POOL_SEED) for d in sources])
+    return train, concat([load_split(domain, "val") for domain in sources])
 
 
 def domain_generalization(
@@ -97,8 +94,7 @@ def domain_generalization(
     budget: Budget,
     device: torch.device,
 ) -> Planner:
-    train = source_union(sources, "train", budget.dg_max_samples, seed)
-    val = source_union(sources, "val", max(1, budget.dg_max_samples // 4), seed)
+    train, val = generalization_samples(sources, budget)
     return _trained_from_theta0(
         theta0,
         "sources",

@@ -13,7 +13,17 @@ from service.jobs.local import LocalExecutor
 from service.metrics import MetricsMiddleware, RequestMetrics
 from service.planning import ModelCache
 from service.problems import install_problem_handlers
-from service.routes import admin, admin_page, checkpoints, datasets, health, jobs, models, plan
+from service.routes import (
+    admin,
+    admin_page,
+    checkpoints,
+    datasets,
+    health,
+    jobs,
+    model_names,
+    models,
+    plan,
+)
 from service.settings import Settings
 from service.stores.blobs import blob_store_for_url
 from service.stores.metadata import metadata_store_for_url
@@ -61,6 +71,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.add_middleware(MetricsMiddleware, metrics=app.state.request_metrics)
     install_problem_handlers(app)
-    for module in (health, checkpoints, datasets, admin, admin_page, jobs, models, plan):
+    routers = (health, checkpoints, datasets, admin, admin_page, jobs, models, model_names, plan)
+    for module in routers:
         app.include_router(module.router)
     return app

@@ -72,6 +72,13 @@ ERROR_STATUS: dict[str, int] = {
     "dataset_not_found": 404,
     "model_not_found": 404,
     "job_not_found": 404,
+    # named models
+    "invalid_model_ref": 422,
+    "model_name_not_found": 404,
+    "model_version_not_found": 404,
+    "alias_not_found": 404,
+    "model_already_named": 409,
+    "model_name_busy": 409,
     "method_not_allowed": 405,
     "conflict": 409,
     # auth

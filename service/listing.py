@@ -57,11 +57,12 @@ def dataset_query(
 
 def model_query(
     job_id: str | None = None,
+    name: Annotated[str | None, Query(description="only the versions of this name")] = None,
     sort: Annotated[str, Query(description=_sort_help(MODEL_SORT_KEYS))] = "created_at",
     limit: Limit = 50,
     cursor: Cursor = None,
 ) -> ModelQuery:
-    return ModelQuery(job_id=job_id, sort=sort, limit=limit, cursor=cursor)
+    return ModelQuery(job_id=job_id, name=name, sort=sort, limit=limit, cursor=cursor)
 
 
 def job_query(

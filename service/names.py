@@ -7,6 +7,9 @@ import re
 from service.errors import InvalidInputError
 
 DATASET_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9 _.\-]{0,99}")
+MODEL_NAME = re.compile(r"[a-z0-9][a-z0-9_.\-]{0,63}")
+# An alias starts with a letter, so `name@3` is always version 3 and never an alias.
+ALIAS = re.compile(r"[a-z][a-z0-9_\-]{0,31}")
 
 
 def check_dataset_name(name: str) -> str:
@@ -17,6 +20,26 @@ def check_dataset_name(name: str) -> str:
             code="invalid_name",
         )
     return name
+
+
+def check_model_name(name: str) -> str:
+    if not MODEL_NAME.fullmatch(name) or ".." in name:
+        raise InvalidInputError(
+            f"model name {name!r} must be 1-64 lower-case letters, digits, '_', '-' or '.', "
+            "start with a letter or digit and contain no '..'",
+            code="invalid_name",
+        )
+    return name
+
+
+def check_alias(alias: str) -> str:
+    if not ALIAS.fullmatch(alias):
+        raise InvalidInputError(
+            f"alias {alias!r} must be 1-32 lower-case letters, digits, '_' or '-' and start "
+            "with a letter",
+            code="invalid_name",
+        )
+    return alias
 
 
 def check_filename(filename: str | None) -> None:

@@ -9,6 +9,7 @@ from collections.abc import Sequence
 from immp_core.checkpoints import load_checkpoint
 from immp_core.models.base import Planner
 from immp_core.planning import Scene, plan_world
+from service.model_names import resolve_model
 from service.stores.blobs import BlobStore
 from service.stores.metadata import MetadataStore
 
@@ -46,9 +47,13 @@ def plan(
     store: MetadataStore,
     blobs: BlobStore,
     cache: ModelCache,
-    model_id: str,
+    model_ref: str,
     scenes: Sequence[Scene],
-) -> list[list[list[float]]]:
-    """World-frame plans of `model_id` for `scenes` (checked by the core's SceneError)."""
+) -> tuple[str, list[list[list[float]]]]:
+    """The model id `model_ref` names now, and its world-frame plans for `scenes`.
+
+    An alias is resolved on every request (it may have moved); the cache is keyed by id.
+    """
+    model_id = resolve_model(store, model_ref).id
     model = cache.get(store, blobs, model_id)
-    return plan_world(model, scenes).tolist()
+    return model_id, plan_world(model, scenes).tolist()

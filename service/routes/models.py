@@ -1,22 +1,27 @@
-"""`GET /models[/{id}]`: merged models with its lineage, learned weights and evaluation."""
+"""`GET /models[/{id}]`: merged models with their lineage, learned weights and evaluation;
+`PUT /models/{id}/name` makes one the next version of a name."""
 
 from __future__ import annotations
 
 from datetime import datetime
 from typing import Any
 
-from fastapi import APIRouter
-from pydantic import BaseModel, Field
+from fastapi import APIRouter, Response, status
+from pydantic import BaseModel, ConfigDict, Field
 
+from service import model_names
 from service.deps import MetadataStoreDep, UserToken
 from service.listing import ModelQueryDep
-from service.stores.records import ModelRecord
+from service.stores.metadata import MetadataStore
+from service.stores.records import ModelRecord, ModelVersionRecord
 
 router = APIRouter(tags=["models"])
 
 
 class ModelOut(BaseModel):
     id: str
+    name: str | None = Field(description="the model name this model is a version of, if any")
+    version: int | None
     checkpoint_id: str = Field(description="the merged weights, a checkpoint of selection 'merged'")
     job_id: str | None
     lineage: dict[str, Any] = Field(description="method, parameters, member checkpoint ids, ...")
@@ -30,8 +35,14 @@ class ModelOut(BaseModel):
     file_url: str
 
     @classmethod
-    def of(cls, record: ModelRecord) -> ModelOut:
-        return cls(**record.model_dump(), file_url=f"/checkpoints/{record.checkpoint_id}/file")
+    def of(cls, record: ModelRecord, store: MetadataStore) -> ModelOut:
+        named = store.find_model_version(record.id)
+        return cls(
+            **record.model_dump(),
+            name=None if named is None else named.name,
+            version=None if named is None else named.version,
+            file_url=f"/checkpoints/{record.checkpoint_id}/file",
+        )
 
 
 class ModelPage(BaseModel):
@@ -39,13 +50,48 @@ class ModelPage(BaseModel):
     next_cursor: str | None
 
 
+class ModelNameIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(min_length=1, max_length=64, examples=["lobby-planner"])
+
+
+class ModelVersionOut(BaseModel):
+    name: str
+    version: int
+    model_id: str
+    created_at: datetime
+    ref: str = Field(description="what `/plan` accepts as `model_id` for this version")
+
+    @classmethod
+    def of(cls, record: ModelVersionRecord) -> ModelVersionOut:
+        return cls(**record.model_dump(), ref=f"{record.name}@{record.version}")
+
+
 @router.get("/models")
 def list_models(query: ModelQueryDep, store: MetadataStoreDep, _token: UserToken) -> ModelPage:
-    """Merged models, optionally the one a job made, keyset-paginated."""
+    """Merged models, optionally those a job made or the versions of a name, keyset-paginated."""
     page = store.list_models(query)
-    return ModelPage(items=[ModelOut.of(r) for r in page.items], next_cursor=page.next_cursor)
+    return ModelPage(
+        items=[ModelOut.of(r, store) for r in page.items], next_cursor=page.next_cursor
+    )
 
 
-@router.get("/models/{model_id}")
-def get_model(model_id: str, store: MetadataStoreDep, _token: UserToken) -> ModelOut:
-    return ModelOut.of(store.get_model(model_id))
+@router.get("/models/{model_ref}")
+def get_model(model_ref: str, store: MetadataStoreDep, _token: UserToken) -> ModelOut:
+    """A model by id, `name@version`, `name@alias` or `name@latest`."""
+    return ModelOut.of(model_names.resolve_model(store, model_ref), store)
+
+
+@router.put(
+    "/models/{model_id}/name",
+    status_code=status.HTTP_201_CREATED,
+    responses={200: {"model": ModelVersionOut, "description": "it already was a version"}},
+)
+def name_model(
+    model_id: str, body: ModelNameIn, response: Response, store: MetadataStoreDep, _token: UserToken
+) -> ModelVersionOut:
+    """Make the model the next version of `name` (409 if it is a version of another name)."""
+    version, created = model_names.name_model(store, model_id, body.name)
+    response.status_code = status.HTTP_201_CREATED if created else status.HTTP_200_OK
+    return ModelVersionOut.of(version)

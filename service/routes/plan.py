@@ -14,6 +14,7 @@ from service.deps import BlobStoreDep, MetadataStoreDep, UserToken
 
 MAX_SCENES = 256
 MAX_NEIGHBORS = 64
+MAX_MODEL_REF = 128
 
 router = APIRouter(tags=["plan"])
 
@@ -41,12 +42,16 @@ class SceneIn(BaseModel):
 class PlanIn(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    model_id: str = Field(min_length=1, max_length=64)
+    model_id: str = Field(
+        min_length=1,
+        max_length=MAX_MODEL_REF,
+        description="a model id, or `name@version`, `name@alias` or `name@latest`",
+    )
     scenes: list[SceneIn] = Field(min_length=1, max_length=MAX_SCENES)
 
 
 class PlanOut(BaseModel):
-    model_id: str
+    model_id: str = Field(description="the id of the model that planned (a reference resolved)")
     plans: list[list[list[float]]] = Field(
         description="per scene 12 world-frame [x, y], 0.4 s apart"
     )
@@ -73,6 +78,5 @@ def plan(
         Scene(scene.ego_history, [neighbor.history for neighbor in scene.neighbors])
         for scene in body.scenes
     ]
-    return PlanOut(
-        model_id=body.model_id, plans=planning.plan(store, blobs, cache, body.model_id, scenes)
-    )
+    model_id, plans = planning.plan(store, blobs, cache, body.model_id, scenes)
+    return PlanOut(model_id=model_id, plans=plans)

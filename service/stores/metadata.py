@@ -12,7 +12,9 @@ from service.stores.records import (
     DatasetRecord,
     JobStatus,
     MergeJobRecord,
+    ModelAliasRecord,
     ModelRecord,
+    ModelVersionRecord,
     NewCheckpoint,
     NewDataset,
     NewModel,
@@ -50,6 +52,7 @@ class DatasetQuery(ListQuery):
 
 class ModelQuery(ListQuery):
     job_id: str | None = None
+    name: str | None = None  # only the versions of this model name
 
 
 class JobQuery(ListQuery):
@@ -134,6 +137,38 @@ class MetadataStore(ABC):
 
     @abstractmethod
     def list_models(self, query: ModelQuery) -> Page[ModelRecord]: ...
+
+    # model names, versions and aliases
+    @abstractmethod
+    def add_model_version(self, name: str, model_id: str) -> ModelVersionRecord:
+        """Make `model_id` the next version of `name`; ConflictError if it already has a name."""
+
+    @abstractmethod
+    def find_model_version(self, model_id: str) -> ModelVersionRecord | None:
+        """The name and version of a model, if it was given one."""
+
+    @abstractmethod
+    def get_model_version(self, name: str, version: int) -> ModelVersionRecord:
+        """The row, or NotFoundError with code `model_version_not_found`."""
+
+    @abstractmethod
+    def list_model_versions(self, name: str) -> list[ModelVersionRecord]:
+        """Every version of `name`, oldest first (empty for an unknown name)."""
+
+    @abstractmethod
+    def set_alias(self, name: str, alias: str, version: int) -> ModelAliasRecord:
+        """Point `name@alias` at `version` (creating or moving it)."""
+
+    @abstractmethod
+    def get_alias(self, name: str, alias: str) -> ModelAliasRecord:
+        """The row, or NotFoundError with code `alias_not_found`."""
+
+    @abstractmethod
+    def delete_alias(self, name: str, alias: str) -> None:
+        """Remove `name@alias`; NotFoundError `alias_not_found` if there is none."""
+
+    @abstractmethod
+    def list_aliases(self, name: str) -> list[ModelAliasRecord]: ...
 
     # tokens
     @abstractmethod

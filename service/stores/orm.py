@@ -12,6 +12,7 @@ from sqlalchemy import (
     DateTime,
     Float,
     ForeignKey,
+    ForeignKeyConstraint,
     Integer,
     String,
     Text,
@@ -22,6 +23,8 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
 ID_LENGTH = 32
 SHA256_LENGTH = 64
+MODEL_NAME_LENGTH = 64
+ALIAS_LENGTH = 32
 
 
 class UTCDateTime(TypeDecorator[datetime]):
@@ -110,6 +113,31 @@ class ModelRow(Base):
     weights: Mapped[dict[str, Any] | None]
     metrics: Mapped[dict[str, Any]]
     created_at: Mapped[datetime]
+
+
+class ModelVersionRow(Base):
+    __tablename__ = "model_versions"
+
+    name: Mapped[str] = mapped_column(String(MODEL_NAME_LENGTH), primary_key=True)
+    version: Mapped[int] = mapped_column(Integer, primary_key=True)
+    model_id: Mapped[str] = mapped_column(ForeignKey("models.id", ondelete="CASCADE"), unique=True)
+    created_at: Mapped[datetime]
+
+
+class ModelAliasRow(Base):
+    __tablename__ = "model_aliases"
+    __table_args__ = (
+        ForeignKeyConstraint(
+            ["name", "version"],
+            ["model_versions.name", "model_versions.version"],
+            ondelete="CASCADE",
+        ),
+    )
+
+    name: Mapped[str] = mapped_column(String(MODEL_NAME_LENGTH), primary_key=True)
+    alias: Mapped[str] = mapped_column(String(ALIAS_LENGTH), primary_key=True)
+    version: Mapped[int] = mapped_column(Integer)
+    updated_at: Mapped[datetime]
 
 
 class TokenRow(Base):

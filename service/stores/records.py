@@ -103,6 +103,24 @@ class ModelRecord(NewModel):
     created_at: datetime
 
 
+class ModelVersionRecord(Record):
+    """Version `version` of the model name `name` is the merged model `model_id`."""
+
+    name: str
+    version: int
+    model_id: str
+    created_at: datetime
+
+
+class ModelAliasRecord(Record):
+    """`name@alias` currently means version `version` of `name`."""
+
+    name: str
+    alias: str
+    version: int
+    updated_at: datetime
+
+
 RecordT = TypeVar("RecordT", bound=Record)
 
 

@@ -34,7 +34,9 @@ from service.stores.orm import (
     CheckpointRow,
     DatasetRow,
     MergeJobRow,
+    ModelAliasRow,
     ModelRow,
+    ModelVersionRow,
     TokenRow,
     utcnow,
 )
@@ -43,7 +45,9 @@ from service.stores.records import (
     DatasetRecord,
     JobStatus,
     MergeJobRecord,
+    ModelAliasRecord,
     ModelRecord,
+    ModelVersionRecord,
     NewCheckpoint,
     NewDataset,
     NewModel,
@@ -57,6 +61,8 @@ SQLITE_BUSY_TIMEOUT_MS = 10_000
 # Nullable sort columns compare through this, so keyset cursors never meet NULL.
 NO_EPOCH = -1
 TIME_SORT_KEYS = ("created_at",)
+# Naming retries when a concurrent naming of the same name took the next version number.
+VERSION_RETRIES = 5
 FOREIGN_CURSOR = "cursor is not one this service issued"
 
 
@@ -142,6 +148,14 @@ def _dataset_record(row: DatasetRow) -> DatasetRecord:
 
 def _model_record(row: ModelRow) -> ModelRecord:
     return ModelRecord.model_validate(row, from_attributes=True)
+
+
+def _version_record(row: ModelVersionRow) -> ModelVersionRecord:
+    return ModelVersionRecord.model_validate(row, from_attributes=True)
+
+
+def _alias_record(row: ModelAliasRow) -> ModelAliasRecord:
+    return ModelAliasRecord.model_validate(row, from_attributes=True)
 
 
 class SqlMetadataStore(MetadataStore):
@@ -348,8 +362,97 @@ class SqlMetadataStore(MetadataStore):
         stmt = select(ModelRow)
         if query.job_id is not None:
             stmt = stmt.where(ModelRow.job_id == query.job_id)
+        if query.name is not None:
+            stmt = stmt.join(ModelVersionRow, ModelVersionRow.model_id == ModelRow.id).where(
+                ModelVersionRow.name == query.name
+            )
         columns = {key: getattr(ModelRow, key) for key in MODEL_SORT_KEYS}
         return self._page(stmt, ModelRow, columns, query, _model_record)
+
+    # model names, versions and aliases
+    def add_model_version(self, name: str, model_id: str) -> ModelVersionRecord:
+        for _attempt in range(VERSION_RETRIES):
+            try:
+                with self._session() as session:
+                    _existing(session, ModelRow, model_id)
+                    named = session.scalars(
+                        select(ModelVersionRow).filter_by(model_id=model_id)
+                    ).one_or_none()
+                    if named is not None:
+                        raise ConflictError(
+                            f"model '{model_id}' is already version {named.version} of "
+                            f"'{named.name}'",
+                            code="model_already_named",
+                        )
+                    latest = session.scalar(
+                        select(func.max(ModelVersionRow.version)).filter_by(name=name)
+                    )
+                    row = ModelVersionRow(
+                        name=name, version=(latest or 0) + 1, model_id=model_id, created_at=utcnow()
+                    )
+                    session.add(row)
+                return _version_record(row)
+            except IntegrityError:
+                continue  # a concurrent naming took this version number; count again
+        raise ConflictError(
+            f"could not give '{model_id}' a version of '{name}': too many concurrent namings",
+            code="model_name_busy",
+        )
+
+    def find_model_version(self, model_id: str) -> ModelVersionRecord | None:
+        with self._session() as session:
+            row = session.scalars(
+                select(ModelVersionRow).filter_by(model_id=model_id)
+            ).one_or_none()
+            return None if row is None else _version_record(row)
+
+    def get_model_version(self, name: str, version: int) -> ModelVersionRecord:
+        with self._session() as session:
+            row = session.get(ModelVersionRow, (name, version))
+            if row is None:
+                raise NotFoundError(
+                    f"model name '{name}' has no version {version}", code="model_version_not_found"
+                )
+            return _version_record(row)
+
+    def list_model_versions(self, name: str) -> list[ModelVersionRecord]:
+        stmt = select(ModelVersionRow).filter_by(name=name).order_by(ModelVersionRow.version)
+        with self._session() as session:
+            return [_version_record(row) for row in session.scalars(stmt)]
+
+    def set_alias(self, name: str, alias: str, version: int) -> ModelAliasRecord:
+        self.get_model_version(name, version)
+        with self._session() as session:
+            row = session.get(ModelAliasRow, (name, alias), with_for_update=True)
+            if row is None:
+                row = ModelAliasRow(name=name, alias=alias, version=version, updated_at=utcnow())
+                session.add(row)
+            else:
+                row.version, row.updated_at = version, utcnow()
+            session.flush()
+            return _alias_record(row)
+
+    def get_alias(self, name: str, alias: str) -> ModelAliasRecord:
+        with self._session() as session:
+            return _alias_record(self._alias_row(session, name, alias))
+
+    def delete_alias(self, name: str, alias: str) -> None:
+        with self._session() as session:
+            session.delete(self._alias_row(session, name, alias))
+
+    @staticmethod
+    def _alias_row(session: Session, name: str, alias: str) -> ModelAliasRow:
+        row = session.get(ModelAliasRow, (name, alias))
+        if row is None:
+            raise NotFoundError(
+                f"model name '{name}' has no alias '{alias}'", code="alias_not_found"
+            )
+        return row
+
+    def list_aliases(self, name: str) -> list[ModelAliasRecord]:
+        stmt = select(ModelAliasRow).filter_by(name=name).order_by(ModelAliasRow.alias)
+        with self._session() as session:
+            return [_alias_record(row) for row in session.scalars(stmt)]
 
     # tokens
     def add_token(self, name: str, role: Role, secret_sha256: str) -> TokenRecord:

@@ -8,6 +8,7 @@ real checkpoints and target tables cut from the shipped ETH-UCY files.
 - `spawn_server(data_dir)`: `immp serve` in a subprocess (kill it to test restarts).
 - `tiny_models`: a seeded theta_0 of a tiny real backbone and members derived from it.
 - `upload_parts(ckpt, ...)`: the multipart `files`/`data` of a `POST /checkpoints`.
+- `register_merged_model(env, tiny_models, seed)`: a model row over a seeded merged checkpoint.
 - `eth_table(lines)`: CSV bytes `frame,agent_id,x,y` from `biwi_hotel.txt` (25 fps).
 """
 
@@ -45,14 +46,22 @@ from service import schema
 from service.app import create_app
 from service.auth import create_token
 from service.settings import Settings
-from service.stores.records import Role
+from service.stores.records import NewModel, Role
 from service.stores.sql import create_sql_engine
 
 REPO = Path(__file__).resolve().parents[2]
 ETH_HOTEL = REPO / "data" / "eth_ucy" / "files" / "biwi_hotel.txt"
 ETH_FPS = 25.0  # ETH-UCY frame numbers count at 25 fps (annotated every 10th frame)
 TEST_MAX_UPLOAD = 512 * 1024
-TABLES = ("checkpoints", "datasets", "merge_jobs", "models", "tokens")
+TABLES = (
+    "checkpoints",
+    "datasets",
+    "merge_jobs",
+    "models",
+    "model_versions",
+    "model_aliases",
+    "tokens",
+)
 TINY_ARCHITECTURE = "gametheoretic"
 TINY_CONFIG = {"hidden": 8}
 TINY_COMPONENT = "planner"
@@ -266,6 +275,17 @@ class TinyModels:
                 TINY_ARCHITECTURE, dict(self.theta0.config), meta, state
             )
         return self._members[key]
+
+
+def register_merged_model(env: ServiceEnv, models: TinyModels, seed: int = 0) -> str:
+    """A model row over a `merged` checkpoint (theta_0 plus a seeded step), uploaded as a user."""
+    for ckpt in (models.theta0, models.member("site", "merged", None, seed)):
+        r = env.http.post("/checkpoints", headers=env.auth(), **_upload_parts(ckpt))
+        assert r.status_code in (200, 201), r.text
+    record = env.app.state.metadata_store.add_model(
+        NewModel(checkpoint_id=r.json()["id"], job_id=None, lineage={}, weights=None, metrics={})
+    )
+    return str(record.id)
 
 
 def _upload_parts(

@@ -14,7 +14,15 @@ from service.errors import SchemaOutOfDateError
 from service.stores.orm import Base
 from service.stores.sql import SqlMetadataStore, create_sql_engine
 
-TABLES = {"checkpoints", "datasets", "merge_jobs", "models", "tokens"}
+TABLES = {
+    "checkpoints",
+    "datasets",
+    "merge_jobs",
+    "models",
+    "model_versions",
+    "model_aliases",
+    "tokens",
+}
 
 
 def tables(db: Path) -> set[str]:

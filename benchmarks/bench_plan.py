@@ -46,7 +46,7 @@ CLIENTS = (1, 32)
 
 def register_model(data_dir: Path) -> tuple[str, str, Checkpoint]:
     """A model row backed by a `merged` checkpoint; returns (model id, user token, ckpt)."""
-    settings = Settings(data_dir=data_dir)
+    settings = Settings(state_dir=data_dir)
     engine = create_sql_engine(settings.db_url)
     schema.upgrade(engine)
     engine.dispose()

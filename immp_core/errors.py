@@ -59,3 +59,9 @@ class OperationCancelledError(ImmpError):
     """Work stopped between steps because its caller asked it to (a cancelled job)."""
 
     code = "cancelled"
+
+
+class DataNotFoundError(ImmpError):
+    """The trajectory data folder is not where the configuration says it is."""
+
+    code = "data_not_found"

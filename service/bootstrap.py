@@ -112,14 +112,14 @@ def quickstart(args: argparse.Namespace) -> int:
 
     from service.app import create_app
 
-    overrides: dict[str, Any] = {} if args.data_dir is None else {"data_dir": args.data_dir}
+    overrides: dict[str, Any] = {} if args.state_dir is None else {"state_dir": args.state_dir}
     settings = Settings(**overrides)
     engine = create_sql_engine(settings.db_url)
     try:
         schema.upgrade(engine)
     finally:
         engine.dispose()
-    pool_dir = settings.data_dir / POOL_FOLDER
+    pool_dir = settings.state_dir / POOL_FOLDER
     if not read_manifest(pool_dir)["entries"]:
         print(
             f"first start: pre-merging a quick '{QUICK_ARCHITECTURE}' pool from "
@@ -129,13 +129,13 @@ def quickstart(args: argparse.Namespace) -> int:
     store = metadata_store_for_url(settings.db_url)
     blobs = blob_store_for_url(settings.blobs_url)
     new, known = register_pool(store, blobs, pool_dir, settings)
-    token = admin_token(store, settings.data_dir)
+    token = admin_token(store, settings.state_dir)
     url = f"http://{args.host}:{args.port}"
     print(
         f"\npool: {new} checkpoint(s) registered, {known} already known ({pool_dir})\n"
         f"database: {settings.db_url}\n"
         f"API docs: {url}/docs\n"
-        f"admin token (also in {settings.data_dir / TOKEN_FILE}): {token}\n"
+        f"admin token (also in {settings.state_dir / TOKEN_FILE}): {token}\n"
         f"pool listing: curl -H 'Authorization: Bearer {token}' {url}/admin/pool\n"
         f"next, in another shell: .venv/bin/immp demo --url {url}\n",
         flush=True,

@@ -15,17 +15,20 @@ from service.stores.sql import create_sql_engine
 
 
 def _settings(args: argparse.Namespace) -> Settings:
-    # Only an explicit --data-dir overrides IMMP_DATA_DIR; the default comes from Settings.
-    overrides: dict[str, Any] = {} if args.data_dir is None else {"data_dir": args.data_dir}
+    # Only an explicit --state-dir overrides IMMP_STATE_DIR; the default comes from Settings.
+    overrides: dict[str, Any] = {} if args.state_dir is None else {"state_dir": args.state_dir}
     return Settings(**overrides)
 
 
-def _data_dir_option(parser: argparse.ArgumentParser) -> None:
+def _state_dir_option(parser: argparse.ArgumentParser) -> None:
+    # --data-dir is the name scripts written against the first release use.
     parser.add_argument(
+        "--state-dir",
         "--data-dir",
+        dest="state_dir",
         type=Path,
         default=None,
-        help="folder of the SQLite file and blobs (default ./.immp, or IMMP_DATA_DIR)",
+        help="folder of the SQLite file and blobs (default ./.immp, or IMMP_STATE_DIR)",
     )
 
 
@@ -70,13 +73,13 @@ def register(subparsers: Any) -> None:
     serve_parser = subparsers.add_parser("serve", help="run the model-zoo HTTP service")
     serve_parser.add_argument("--host", default="127.0.0.1")
     serve_parser.add_argument("--port", type=int, default=8000)
-    _data_dir_option(serve_parser)
+    _state_dir_option(serve_parser)
     serve_parser.set_defaults(handler=serve)
 
     db_parser = subparsers.add_parser("db", help="database schema")
     db_verbs = db_parser.add_subparsers(dest="db_verb", required=True)
     upgrade_parser = db_verbs.add_parser("upgrade", help="migrate the schema to the latest version")
-    _data_dir_option(upgrade_parser)
+    _state_dir_option(upgrade_parser)
     upgrade_parser.set_defaults(handler=db_upgrade)
 
     token_parser = subparsers.add_parser("token", help="API tokens")
@@ -84,7 +87,7 @@ def register(subparsers: Any) -> None:
     create_parser = token_verbs.add_parser("create", help="print a new bearer token")
     create_parser.add_argument("--admin", action="store_true", help="an admin token")
     create_parser.add_argument("--name", default=None, help="a label for the token")
-    _data_dir_option(create_parser)
+    _state_dir_option(create_parser)
     create_parser.set_defaults(handler=token_create)
 
     # The main job and its walk-through (service/bootstrap.py, service/demo.py).
@@ -93,7 +96,7 @@ def register(subparsers: Any) -> None:
     )
     quick_parser.add_argument("--host", default="127.0.0.1")
     quick_parser.add_argument("--port", type=int, default=8000)
-    _data_dir_option(quick_parser)
+    _state_dir_option(quick_parser)
     quick_parser.set_defaults(handler=_quickstart)
 
     demo_parser = subparsers.add_parser(
@@ -101,7 +104,9 @@ def register(subparsers: Any) -> None:
     )
     demo_parser.add_argument("--url", default="http://127.0.0.1:8000")
     demo_parser.add_argument("--token", default=None, help="default: DATA_DIR/admin-token")
-    demo_parser.add_argument("--data-dir", type=Path, default=Path(".immp"))
+    demo_parser.add_argument(
+        "--state-dir", "--data-dir", dest="state_dir", type=Path, default=Path(".immp")
+    )
     demo_parser.add_argument("--epochs", type=int, default=5, help="merge-weight epochs")
     demo_parser.set_defaults(handler=_demo)
 

@@ -160,6 +160,6 @@ def run_demo(url: str, token: str, epochs: int = 5) -> str:
 
 
 def demo(args: argparse.Namespace) -> int:
-    token = args.token or _default_token(args.data_dir)
+    token = args.token or _default_token(args.state_dir)
     run_demo(args.url, token, epochs=args.epochs)
     return 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from importlib.resources import files
 from pathlib import Path
 
 from alembic import command
@@ -12,7 +13,16 @@ from sqlalchemy import Engine
 
 from service.errors import SchemaOutOfDateError
 
-MIGRATIONS_DIR = Path(__file__).resolve().parent.parent / "migrations"
+
+def _migrations_dir() -> Path:
+    # The `migrations` package (the repository's top-level folder, a package in the wheel).
+    location = files("migrations")
+    if not isinstance(location, Path):
+        raise RuntimeError(f"migrations must be installed as files, not inside {location}")
+    return location
+
+
+MIGRATIONS_DIR = _migrations_dir()
 UPGRADE_COMMAND = "immp db upgrade"
 
 

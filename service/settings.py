@@ -29,12 +29,12 @@ class Settings(BaseSettings):
     """Where the service keeps its data and how much it accepts.
 
     `database_url` and `blob_url` default to a SQLite file and a blob folder inside
-    `data_dir`, so `immp serve --data-dir DIR` needs nothing else.
+    `state_dir` (IMMP_STATE_DIR), so `immp serve --state-dir DIR` needs nothing else.
     """
 
     model_config = SettingsConfigDict(env_prefix="IMMP_", extra="ignore")
 
-    data_dir: Path = Path(".immp")
+    state_dir: Path = Path(".immp")
     database_url: str | None = None
     blob_url: str | None = None
     max_upload_bytes: int = Field(default=64 * 1024 * 1024, gt=0)
@@ -47,12 +47,12 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _fill_defaults(self) -> Settings:
-        data_dir = self.data_dir.expanduser().absolute()
-        self.data_dir = data_dir
+        state_dir = self.state_dir.expanduser().absolute()
+        self.state_dir = state_dir
         if self.database_url is None:
             self.database_url = self._default_db_url()
         if self.blob_url is None:
-            self.blob_url = f"file://{data_dir / 'blobs'}"
+            self.blob_url = f"file://{state_dir / 'blobs'}"
         return self
 
     @property
@@ -73,12 +73,12 @@ class Settings(BaseSettings):
     def upgrade_command(self) -> str:
         """The exact command that brings this configuration's database to the latest schema."""
         if self.db_url == self._default_db_url():
-            return f"immp db upgrade --data-dir {self.data_dir}"
+            return f"immp db upgrade --state-dir {self.state_dir}"
         shown = make_url(self.db_url).render_as_string(hide_password=True)
         return f"IMMP_DATABASE_URL='{shown}' immp db upgrade"
 
     def _default_db_url(self) -> str:
-        return f"sqlite:///{self.data_dir / 'immp.db'}"
+        return f"sqlite:///{self.state_dir / 'immp.db'}"
 
     def check_production(self) -> None:
         """In production mode, refuse the placeholder secrets of examples and compose files."""

@@ -12,7 +12,7 @@ import pytest
 from immp_core.data import domains
 from immp_core.data.domains import SPLITS, domain_names, load_domain, sources_for, split_tracks
 from immp_core.data.tracks import Tracks
-from immp_core.errors import UnknownNameError
+from immp_core.errors import DataNotFoundError, UnknownNameError
 
 
 def test_registry_names_every_shipped_domain() -> None:
@@ -48,7 +48,7 @@ def private_data(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     (root / "eth_ucy").mkdir(parents=True)
     shutil.copy(domains.data_root() / "eth_ucy" / "manifest.json", root / "eth_ucy")
     shutil.copytree(domains.data_root() / "thor", root / "thor")
-    monkeypatch.setenv("IMMP_DATA_DIR", str(root))
+    monkeypatch.setenv("IMMP_TRAJECTORY_DATA", str(root))
     monkeypatch.setenv("IMMP_CACHE_DIR", str(tmp_path / "cache"))
     domains._registry.cache_clear()
     domains._manifest.cache_clear()
@@ -84,3 +84,19 @@ def test_manifest_lists_existing_files_with_their_hashes() -> None:
             for name in files:
                 assert (domains.data_root() / "eth_ucy" / "files" / name).is_file()
                 assert name in manifest["sha256"]
+
+
+def test_roots_follow_their_variables_and_the_platform(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.delenv("IMMP_CACHE_DIR", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    # Never inside the package (an installed wheel's site-packages), but the user cache.
+    assert domains.cache_root() == tmp_path / "xdg" / "immp"
+    monkeypatch.setenv("IMMP_TRAJECTORY_DATA", str(tmp_path / "copy"))
+    assert domains.data_root() == tmp_path / "copy"
+    # Without the variable, an installed package (no checkout data/ beside it) says what to set.
+    monkeypatch.delenv("IMMP_TRAJECTORY_DATA")
+    monkeypatch.setattr(domains, "CHECKOUT_DATA", tmp_path / "no-checkout" / "data")
+    with pytest.raises(DataNotFoundError, match="IMMP_TRAJECTORY_DATA"):
+        domains.data_root()

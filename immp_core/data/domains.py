@@ -25,13 +25,14 @@ from functools import cache
 from pathlib import Path
 
 import numpy as np
+import platformdirs
 
 from immp_core.data.crowdnav import read_crowdnav
 from immp_core.data.readers.ethucy import read_ethucy
 from immp_core.data.readers.thor import read_thor
 from immp_core.data.samples import SampleSet, build_samples
 from immp_core.data.tracks import GridTracks, Tracks, to_grid
-from immp_core.errors import UnknownNameError
+from immp_core.errors import DataNotFoundError, UnknownNameError
 
 SPLITS = ("train", "val", "test")
 TIME_FRACTIONS = (0.6, 0.2, 0.2)
@@ -43,16 +44,29 @@ SCENES = ("eth", "hotel", "univ", "zara1", "zara2")
 SAMPLES_VERSION = "2"
 
 
+# The repository's `data/` folder; an installed wheel has none, so it needs the variable.
+CHECKOUT_DATA = Path(__file__).resolve().parents[2] / "data"
+TRAJECTORY_DATA_VARIABLE = "IMMP_TRAJECTORY_DATA"
+CACHE_VARIABLE = "IMMP_CACHE_DIR"
+
+
 def data_root() -> Path:
-    """The shipped `data/` folder (IMMP_DATA_DIR overrides)."""
-    override = os.environ.get("IMMP_DATA_DIR")
-    return Path(override) if override else Path(__file__).resolve().parents[2] / "data"
+    """The trajectory data folder: IMMP_TRAJECTORY_DATA, else the source checkout's `data/`."""
+    override = os.environ.get(TRAJECTORY_DATA_VARIABLE)
+    if override:
+        return Path(override)
+    if not CHECKOUT_DATA.is_dir():
+        raise DataNotFoundError(
+            f"no trajectory data: set {TRAJECTORY_DATA_VARIABLE} to a copy of the repository's "
+            "data/ folder (an installed package does not carry it)"
+        )
+    return CHECKOUT_DATA
 
 
 def cache_root() -> Path:
-    """Where built samples are kept (IMMP_CACHE_DIR overrides)."""
-    override = os.environ.get("IMMP_CACHE_DIR")
-    return Path(override) if override else Path(__file__).resolve().parents[2] / ".cache"
+    """Where built samples are kept: IMMP_CACHE_DIR, else the user cache folder (XDG)."""
+    override = os.environ.get(CACHE_VARIABLE)
+    return Path(override) if override else Path(platformdirs.user_cache_dir("immp"))
 
 
 @dataclass(frozen=True)

@@ -87,7 +87,7 @@ def test_delete_member_removes_row_and_blob_but_theta0_stays_while_referenced(
     service_env, pool
 ) -> None:
     http, admin = service_env.http, service_env.admin
-    blobs = service_env.settings.data_dir / "blobs"
+    blobs = service_env.settings.state_dir / "blobs"
     member = pool["eth/best_ade"]
     assert (blobs / member["sha256"][:2] / member["sha256"]).is_file()
     assert http.delete(f"/admin/checkpoints/{member['id']}", headers=admin).status_code == 204

@@ -46,7 +46,7 @@ def test_revoked_token_is_refused(service_env) -> None:
 
 def test_token_create_prints_only_the_token_and_stores_only_its_hash(tmp_path) -> None:
     data_dir = tmp_path / "immp"
-    schema.upgrade(create_sql_engine(Settings(data_dir=data_dir).db_url))
+    schema.upgrade(create_sql_engine(Settings(state_dir=data_dir).db_url))
     out = subprocess.run(
         [
             sys.executable,

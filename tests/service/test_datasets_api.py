@@ -28,5 +28,5 @@ def test_upload_reports_the_split_counts_the_core_computes(service_env, eth_tabl
     assert r.headers["location"] == f"/datasets/{body['id']}"
     fetched = service_env.http.get(f"/datasets/{body['id']}", headers=service_env.auth())
     assert fetched.json() == body
-    blob = service_env.settings.data_dir / "blobs" / body["sha256"][:2] / body["sha256"]
+    blob = service_env.settings.state_dir / "blobs" / body["sha256"][:2] / body["sha256"]
     assert blob.read_bytes() == table

@@ -36,11 +36,11 @@ def test_serve_refuses_an_empty_schema_and_names_the_command(tmp_path: Path) -> 
     )
     assert result.returncode == 2
     assert "schema_out_of_date" in result.stderr
-    assert f"immp db upgrade --data-dir {data_dir.absolute()}" in result.stderr
+    assert f"immp db upgrade --state-dir {data_dir.absolute()}" in result.stderr
 
 
 def test_app_startup_refuses_an_empty_schema(tmp_path: Path) -> None:
-    app = create_app(Settings(data_dir=tmp_path / "immp"))
+    app = create_app(Settings(state_dir=tmp_path / "immp"))
     with pytest.raises(Exception, match="immp db upgrade"), TestClient(app):
         pass
 
@@ -57,13 +57,13 @@ def test_restart_sweeps_orphan_blobs_and_temp_files_but_keeps_registered_ones(
             "token",
             "create",
             "--data-dir",
-            str(settings.data_dir),
+            str(settings.state_dir),
         ],
         capture_output=True,
         text=True,
         check=True,
     ).stdout.strip()
-    server = spawn_server(settings.data_dir)
+    server = spawn_server(settings.state_dir)
     r = httpx.post(
         f"{server.url}/checkpoints",
         headers={"Authorization": f"Bearer {token}"},
@@ -74,7 +74,7 @@ def test_restart_sweeps_orphan_blobs_and_temp_files_but_keeps_registered_ones(
     kept = r.json()["sha256"]
     server.kill()  # a crash: what an upload in flight would leave behind is faked below
 
-    blobs = settings.data_dir / "blobs"
+    blobs = settings.state_dir / "blobs"
     orphan = b"bytes whose row was never written"
     orphan_path = blobs / sha256_hex(orphan)[:2] / sha256_hex(orphan)
     orphan_path.parent.mkdir(parents=True, exist_ok=True)
@@ -82,7 +82,7 @@ def test_restart_sweeps_orphan_blobs_and_temp_files_but_keeps_registered_ones(
     temp_path = blobs / kept[:2] / ".tmp-0123456789abcdef"
     temp_path.write_bytes(b"half a checkpoint")
 
-    server = spawn_server(settings.data_dir)
+    server = spawn_server(settings.state_dir)
     assert not orphan_path.exists() and not temp_path.exists()
     assert (blobs / kept[:2] / kept).is_file()
     download = httpx.get(

@@ -12,13 +12,16 @@ from service.settings import Settings
 from service.stores.blobs import FileBlobStore, blob_store_for_url, sha256_hex
 
 
-def test_defaults_live_in_the_data_dir(tmp_path: Path, monkeypatch) -> None:
+def test_defaults_live_in_the_state_dir(tmp_path: Path, monkeypatch) -> None:
     monkeypatch.chdir(tmp_path)
+    # The core's trajectory-data variable says nothing about where the service keeps state.
+    monkeypatch.setenv("IMMP_TRAJECTORY_DATA", str(tmp_path / "trajectories"))
+    monkeypatch.setenv("IMMP_DATA_DIR", str(tmp_path / "old-ambiguous-name"))
     settings = Settings()
-    assert settings.data_dir == tmp_path / ".immp"
+    assert settings.state_dir == tmp_path / ".immp"
     assert settings.db_url == f"sqlite:///{tmp_path / '.immp' / 'immp.db'}"
     assert settings.blobs_url == f"file://{tmp_path / '.immp' / 'blobs'}"
-    monkeypatch.setenv("IMMP_DATA_DIR", str(tmp_path / "elsewhere"))
+    monkeypatch.setenv("IMMP_STATE_DIR", str(tmp_path / "elsewhere"))
     monkeypatch.setenv("IMMP_MAX_UPLOAD_BYTES", "1234")
     from_env = Settings()
     assert from_env.db_url == f"sqlite:///{tmp_path / 'elsewhere' / 'immp.db'}"

@@ -1,10 +1,14 @@
 """Fixtures for service tests: migrated data dirs, real servers on 127.0.0.1, tokens, tiny
 real checkpoints and target tables cut from the shipped ETH-UCY files.
 
-- `service_env` / `module_service_env`: a migrated data dir with a real SQLite file, the
-  app, a real uvicorn server in a thread on a free port, an httpx client, an admin and a
-  user token, and `snapshot()` of every row and blob file (for "nothing changed" checks).
-- `migrated`: settings of a fresh migrated data dir, nothing running.
+- `backend`: "sqlite" unless a module or test parametrizes it over `BACKENDS` (indirect);
+  "postgresql" runs on a fresh database of the server at IMMP_TEST_POSTGRES_URL (.ci/run
+  starts one) and is skipped only when that variable is unset.
+- `service_env` / `module_service_env`: a migrated data dir with a real database of the
+  `backend`, the app, a real uvicorn server in a thread on a free port, an httpx client,
+  an admin and a user token, and `snapshot()` of every row and blob file (for "nothing
+  changed" checks).
+- `migrated`: settings of a fresh migrated data dir (and `backend` database), nothing running.
 - `spawn_server(data_dir)`: `immp serve` in a subprocess (kill it to test restarts).
 - `tiny_models`: a seeded theta_0 of a tiny real backbone and members derived from it.
 - `upload_parts(ckpt, ...)`: the multipart `files`/`data` of a `POST /checkpoints`.
@@ -17,8 +21,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import secrets
 import socket
-import sqlite3
 import subprocess
 import sys
 import threading
@@ -33,6 +37,8 @@ import httpx
 import pytest
 import torch
 import uvicorn
+from sqlalchemy import create_engine, text
+from sqlalchemy.engine import make_url
 
 from immp_core.checkpoints import (
     SHARED_DOMAIN,
@@ -65,11 +71,50 @@ TABLES = (
 TINY_ARCHITECTURE = "gametheoretic"
 TINY_CONFIG = {"hidden": 8}
 TINY_COMPONENT = "planner"
+POSTGRES_URL = os.environ.get("IMMP_TEST_POSTGRES_URL")
+BACKENDS = [
+    "sqlite",
+    pytest.param(
+        "postgresql",
+        marks=pytest.mark.skipif(POSTGRES_URL is None, reason="IMMP_TEST_POSTGRES_URL is unset"),
+    ),
+]
 
 
-def migrated_settings(data_dir: Path, **overrides: Any) -> Settings:
-    """Settings for `data_dir`, its SQLite file upgraded to the head revision."""
-    settings = Settings(data_dir=data_dir, max_upload_bytes=TEST_MAX_UPLOAD, **overrides)
+@pytest.fixture(scope="module")
+def backend(request: pytest.FixtureRequest) -> str:
+    """The metadata database kind; parametrize it (indirect) over BACKENDS to run on both."""
+    return str(getattr(request, "param", "sqlite"))
+
+
+@contextmanager
+def fresh_database(backend: str) -> Iterator[str | None]:
+    """None for SQLite (the state dir's own file), else the URL of a new empty PostgreSQL
+    database, dropped afterwards."""
+    if backend == "sqlite":
+        yield None
+        return
+    assert POSTGRES_URL is not None  # BACKENDS skips postgresql without it
+    name = f"immp_test_{secrets.token_hex(6)}"
+    server = create_engine(POSTGRES_URL, isolation_level="AUTOCOMMIT")
+    with server.connect() as conn:
+        conn.execute(text(f'CREATE DATABASE "{name}"'))
+    try:
+        yield make_url(POSTGRES_URL).set(database=name).render_as_string(hide_password=False)
+    finally:
+        with server.connect() as conn:
+            # FORCE: servers and workers of the test may still hold connections.
+            conn.execute(text(f'DROP DATABASE "{name}" WITH (FORCE)'))
+        server.dispose()
+
+
+def migrated_settings(
+    data_dir: Path, database_url: str | None = None, **overrides: Any
+) -> Settings:
+    """Settings for `data_dir` (and `database_url`, else its SQLite file) at the head revision."""
+    if database_url is not None:
+        overrides["database_url"] = database_url
+    settings = Settings(state_dir=data_dir, max_upload_bytes=TEST_MAX_UPLOAD, **overrides)
     engine = create_sql_engine(settings.db_url)
     schema.upgrade(engine)
     engine.dispose()
@@ -103,10 +148,10 @@ def running_server(app: Any) -> Iterator[str]:
 
 def snapshot(settings: Settings) -> dict[str, Any]:
     """Every row of every table and every file under the data dir's blob folder."""
-    db_path = settings.db_url.removeprefix("sqlite:///")
-    with sqlite3.connect(f"file:{db_path}?mode=ro", uri=True) as conn:
-        rows = {t: sorted(map(repr, conn.execute(f"SELECT * FROM {t}"))) for t in TABLES}
-    conn.close()
+    engine = create_sql_engine(settings.db_url)
+    with engine.connect() as conn:
+        rows = {t: sorted(map(repr, conn.execute(text(f"SELECT * FROM {t}")))) for t in TABLES}
+    engine.dispose()
     blob_root = Path(settings.blobs_url.removeprefix("file://"))
     files = (
         sorted(
@@ -141,31 +186,37 @@ class ServiceEnv:
 
 
 @contextmanager
-def service_running(data_dir: Path) -> Iterator[ServiceEnv]:
-    settings = migrated_settings(data_dir)
-    app = create_app(settings)
-    store = app.state.metadata_store
-    admin_token, _ = create_token(store, "test-admin", Role.ADMIN)
-    user_token, _ = create_token(store, "test-user", Role.USER)
-    with running_server(app) as url, httpx.Client(base_url=url, timeout=60) as http:
-        yield ServiceEnv(settings, app, url, http, admin_token, user_token)
+def service_running(data_dir: Path, backend: str = "sqlite") -> Iterator[ServiceEnv]:
+    with fresh_database(backend) as database_url:
+        settings = migrated_settings(data_dir, database_url)
+        app = create_app(settings)
+        store = app.state.metadata_store
+        admin_token, _ = create_token(store, "test-admin", Role.ADMIN)
+        user_token, _ = create_token(store, "test-user", Role.USER)
+        with running_server(app) as url, httpx.Client(base_url=url, timeout=60) as http:
+            yield ServiceEnv(settings, app, url, http, admin_token, user_token)
+        # The app's own pool must let go before the database can be dropped cleanly.
+        store.engine.dispose()
 
 
 @pytest.fixture
-def migrated(tmp_path: Path) -> Settings:
-    """Settings of a fresh data dir whose SQLite file is at the head revision (no server)."""
-    return migrated_settings(tmp_path / "immp")
+def migrated(tmp_path: Path, backend: str) -> Iterator[Settings]:
+    """Settings of a fresh data dir whose database is at the head revision (no server)."""
+    with fresh_database(backend) as database_url:
+        yield migrated_settings(tmp_path / "immp", database_url)
 
 
 @pytest.fixture
-def service_env(tmp_path: Path) -> Iterator[ServiceEnv]:
-    with service_running(tmp_path / "immp") as env:
+def service_env(tmp_path: Path, backend: str) -> Iterator[ServiceEnv]:
+    with service_running(tmp_path / "immp", backend) as env:
         yield env
 
 
 @pytest.fixture(scope="module")
-def module_service_env(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServiceEnv]:
-    with service_running(tmp_path_factory.mktemp("service") / "immp") as env:
+def module_service_env(
+    tmp_path_factory: pytest.TempPathFactory, backend: str
+) -> Iterator[ServiceEnv]:
+    with service_running(tmp_path_factory.mktemp("service") / "immp", backend) as env:
         yield env
 
 

@@ -14,12 +14,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import BACKENDS
 
 from immp_core.checkpoints import read_header
 from immp_core.data.domains import load_split
 from immp_core.pretrain import pretrain_on_samples
 from service.bootstrap import checkpoint_metadata, pool_files
 from service.demo import THOR_FPS, scene_at, thor_table
+
+# Every test here runs on SQLite and on PostgreSQL.
+pytestmark = pytest.mark.parametrize("backend", BACKENDS, indirect=True)
 
 SOURCES = ("hotel", "zara1")
 TINY = {"hidden": 8}

@@ -6,9 +6,13 @@ import math
 import time
 
 import pytest
+from conftest import BACKENDS
 
 from immp_core.checkpoints import Checkpoint
 from service.demo import THOR_FPS, scene_at, thor_table
+
+# Every test here runs on SQLite and on PostgreSQL.
+pytestmark = pytest.mark.parametrize("backend", BACKENDS, indirect=True)
 
 GROUPS = {"ego", "surr", "inter", "else"}
 

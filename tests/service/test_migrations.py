@@ -1,13 +1,14 @@
-"""Alembic is the schema: empty -> head -> base on a fresh SQLite file, and it matches the ORM."""
+"""Alembic is the schema: empty -> head -> base on SQLite and PostgreSQL, matching the ORM."""
 
 from __future__ import annotations
 
-import sqlite3
 from pathlib import Path
 
 import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
+from conftest import BACKENDS, fresh_database
+from sqlalchemy import inspect
 
 from service import schema
 from service.errors import SchemaOutOfDateError
@@ -25,32 +26,26 @@ TABLES = {
 }
 
 
-def tables(db: Path) -> set[str]:
-    with sqlite3.connect(db) as conn:
-        names = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
-    conn.close()
-    return names - {"alembic_version"}
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_upgrade_to_head_then_downgrade_to_base(tmp_path: Path, backend: str) -> None:
+    with fresh_database(backend) as database_url:
+        engine = create_sql_engine(database_url or f"sqlite:///{tmp_path / 'immp.db'}")
+        assert schema.current_revision(engine) is None
+        with pytest.raises(SchemaOutOfDateError, match="immp db upgrade"):
+            schema.verify_schema(engine)
 
-
-def test_upgrade_to_head_then_downgrade_to_base(tmp_path: Path) -> None:
-    db = tmp_path / "immp.db"
-    engine = create_sql_engine(f"sqlite:///{db}")
-    assert schema.current_revision(engine) is None
-    with pytest.raises(SchemaOutOfDateError, match="immp db upgrade"):
+        schema.upgrade(engine)
+        assert schema.current_revision(engine) == schema.head_revision()
+        assert set(inspect(engine).get_table_names()) - {"alembic_version"} == TABLES
         schema.verify_schema(engine)
+        with engine.connect() as conn:
+            # The ORM classes and the migrations describe the same schema, column for column.
+            assert compare_metadata(MigrationContext.configure(conn), Base.metadata) == []
 
-    schema.upgrade(engine)
-    assert schema.current_revision(engine) == schema.head_revision()
-    assert tables(db) == TABLES
-    schema.verify_schema(engine)
-    with engine.connect() as conn:
-        # The ORM classes and the migrations describe the same schema, column for column.
-        assert compare_metadata(MigrationContext.configure(conn), Base.metadata) == []
-
-    schema.downgrade(engine, "base")
-    assert schema.current_revision(engine) is None
-    assert tables(db) == set()
-    engine.dispose()
+        schema.downgrade(engine, "base")
+        assert schema.current_revision(engine) is None
+        assert set(inspect(engine).get_table_names()) - {"alembic_version"} == set()
+        engine.dispose()
 
 
 def test_sqlite_connections_get_wal_busy_timeout_and_foreign_keys(tmp_path: Path) -> None:

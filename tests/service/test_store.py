@@ -1,14 +1,18 @@
-"""The SQL metadata store on a real SQLite file: records out, jobs, models guarding weights."""
+"""The SQL metadata store on SQLite and PostgreSQL: records out, jobs, models guarding weights."""
 
 from __future__ import annotations
 
 from datetime import UTC, datetime
 
 import pytest
+from conftest import BACKENDS
 
 from service.errors import ConflictError, NotFoundError
 from service.stores.metadata import metadata_store_for_url
 from service.stores.records import JobStatus, MergeJobRecord, NewCheckpoint, NewModel
+
+# Every test here runs on SQLite and on PostgreSQL.
+pytestmark = pytest.mark.parametrize("backend", BACKENDS, indirect=True)
 
 
 def checkpoint(sha: str, selection: str = "merged") -> NewCheckpoint:

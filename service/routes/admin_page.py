@@ -9,11 +9,12 @@ up in access logs and browser history).
 from __future__ import annotations
 
 from html import escape
+from typing import Any
 
 from fastapi import APIRouter
 from fastapi.responses import HTMLResponse
 
-from service import checkpoints
+from service import cards, checkpoints
 from service.deps import AdminToken, MetadataStoreDep
 from service.stores.metadata import MAX_PAGE_SIZE, CheckpointQuery, JobQuery, MetadataStore
 from service.stores.records import CheckpointRecord, ModelRecord
@@ -91,6 +92,51 @@ def _heatmap(model: ModelRecord) -> str:
     )
 
 
+def _cell(value: object) -> str:
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return "-" if value is None else str(value)
+
+
+def _card_html(card: dict[str, Any]) -> str:
+    """The model card's tables (the Markdown card's content, as HTML)."""
+    model, budget, best = card["model"], card["budget"], card["best_member"]
+
+    def table(headers: list[str], rows: list[list[Any]]) -> str:
+        return _table(headers, [[_cell(v) for v in row] for row in rows])
+
+    summary = (
+        f"{model['architecture']} planner {model['ref'] or model['id']}, method "
+        f"{card['method']}, {budget['members']} members, parameters {budget['params']}"
+        + (f", {budget['job_wall_seconds']} s of job time" if "job_wall_seconds" in budget else "")
+    )
+    best_line = ""
+    if best is not None:
+        chosen = f"{best.get('label')} ({best.get('rule')})"
+        best_line = f"<p>best member: {escape(chosen)}</p>"
+    members = [
+        [m["label"], m["domain"], m["selection"], m["epoch"], m["checkpoint_id"]]
+        for m in card["members"]
+    ]
+    weights = (
+        "<p>no learned weights (a closed-form merge)</p>"
+        if card["weights"] is None
+        else table(["member", *card["weights"]["groups"]], cards.weight_rows(card))
+    )
+    return (
+        f"<h2>Model card of {escape(model['id'])}</h2><p>{escape(summary)}</p>"
+        + "<h3>Members</h3>"
+        + table(["label", "domain", "selection", "epoch", "checkpoint"], members)
+        + f"<h3>Learned merge weights</h3>{weights}"
+        + f"<h3>Evaluation on the target</h3>{best_line}"
+        + table(
+            ["split", "planner", "samples", "ADE", "FDE", "MR", "CR"], cards.evaluation_rows(card)
+        )
+        + "<h3>Data: provenance and licence</h3>"
+        + table(["data", "role", "source", "licence"], cards.data_rows(card))
+    )
+
+
 def _model_for(store: MetadataStore, model_or_job_id: str) -> ModelRecord | str:
     """The model named by a model id, or by the job that produced it; else why there is none."""
     if not model_or_job_id.startswith("job_"):
@@ -103,14 +149,18 @@ def _model_for(store: MetadataStore, model_or_job_id: str) -> ModelRecord | str:
 
 @router.get("/ui", response_class=HTMLResponse)
 def admin_ui(store: MetadataStoreDep, _token: AdminToken, model: str | None = None) -> HTMLResponse:
-    """The pool, the latest merge jobs and, for `?model=mdl_...` (or `job_...`), its weights."""
+    """The pool, the latest merge jobs and, for `?model=mdl_...` (or `job_...`), its card."""
     pool = checkpoints.list_pool(store, CheckpointQuery(sort="-created_at", limit=MAX_PAGE_SIZE))
     jobs = store.query_jobs(JobQuery(sort="-created_at", limit=RECENT_JOBS)).items
     found = _model_for(store, model) if model else None
     weights = (
         ""
         if found is None
-        else (f"<p>{escape(found)}</p>" if isinstance(found, str) else _heatmap(found))
+        else (
+            f"<p>{escape(found)}</p>"
+            if isinstance(found, str)
+            else _card_html(cards.model_card(store, found)) + _heatmap(found)
+        )
     )
     job_rows = [[j.id, j.status.value, f"{j.progress:.0%}", j.model_id or "-"] for j in jobs]
     more = " (newest first, first page only)" if pool.next_cursor else ""

@@ -1,21 +1,23 @@
 """`GET /models[/{id}]`: merged models with their lineage, learned weights and evaluation;
-`PUT /models/{id}/name` makes one the next version of a name."""
+`GET /models/{id}/card`; `PUT /models/{id}/name` makes one the next version of a name."""
 
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any
+from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Response, status
+from fastapi import APIRouter, Query, Request, Response, status
+from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
-from service import model_names
+from service import cards, model_names
 from service.deps import MetadataStoreDep, UserToken
 from service.listing import ModelQueryDep
 from service.stores.metadata import MetadataStore
 from service.stores.records import ModelRecord, ModelVersionRecord
 
 router = APIRouter(tags=["models"])
+CardFormat = Literal["json", "markdown"]
 
 
 class ModelOut(BaseModel):
@@ -81,6 +83,27 @@ def list_models(query: ModelQueryDep, store: MetadataStoreDep, _token: UserToken
 def get_model(model_ref: str, store: MetadataStoreDep, _token: UserToken) -> ModelOut:
     """A model by id, `name@version`, `name@alias` or `name@latest`."""
     return ModelOut.of(model_names.resolve_model(store, model_ref), store)
+
+
+@router.get(
+    "/models/{model_ref}/card",
+    responses={200: {"content": {"application/json": {}, "text/markdown": {}}}},
+)
+def get_model_card(
+    model_ref: str,
+    request: Request,
+    store: MetadataStoreDep,
+    _token: UserToken,
+    format: Annotated[CardFormat | None, Query(description="default: by the Accept header")] = None,
+) -> Response:
+    """The model card: members, learned weights, budget, target metrics, data provenance."""
+    card = cards.model_card(store, model_names.resolve_model(store, model_ref))
+    wanted = format or (
+        "markdown" if "text/markdown" in request.headers.get("accept", "") else "json"
+    )
+    if wanted == "markdown":
+        return Response(cards.card_markdown(card), media_type="text/markdown; charset=utf-8")
+    return JSONResponse(card)
 
 
 @router.put(

@@ -13,6 +13,7 @@ real checkpoints and target tables cut from the shipped ETH-UCY files.
 - `tiny_models`: a seeded theta_0 of a tiny real backbone and members derived from it.
 - `upload_parts(ckpt, ...)`: the multipart `files`/`data` of a `POST /checkpoints`.
 - `register_merged_model(env, tiny_models, seed)`: a model row over a seeded merged checkpoint.
+- `merged_on_thor`: a real finished one-epoch IMMP job on the module's server.
 - `eth_table(lines)`: CSV bytes `frame,agent_id,x,y` from `biwi_hotel.txt` (25 fps).
 """
 
@@ -337,6 +338,52 @@ def register_merged_model(env: ServiceEnv, models: TinyModels, seed: int = 0) ->
         NewModel(checkpoint_id=r.json()["id"], job_id=None, lineage={}, weights=None, metrics={})
     )
     return str(record.id)
+
+
+def merge_on_thor(env: ServiceEnv, models: TinyModels, **changes: Any) -> dict[str, Any]:
+    """A real one-epoch IMMP job over three tiny members for the THÖR run; its finished row."""
+    from service.demo import THOR_FPS, thor_table
+
+    ids = []
+    for ckpt in (
+        models.theta0,
+        models.member("eth", "best_ade"),
+        models.member("hotel", "best_fde"),
+        models.member("zara1", "epoch", 5),
+    ):
+        r = env.http.post("/checkpoints", headers=env.auth(), **_upload_parts(ckpt))
+        assert r.status_code in (200, 201), r.text
+        ids.append(r.json()["id"])
+    r = env.http.post(
+        "/datasets",
+        headers=env.auth(),
+        files={"file": ("thor1.csv", thor_table())},
+        data={"name": "thor1", "fps": str(THOR_FPS)},
+    )
+    assert r.status_code == 201, r.text
+    body = {
+        "architecture": TINY_ARCHITECTURE,
+        "target_dataset_id": r.json()["id"],
+        "checkpoint_ids": ids[1:],
+        "epochs": 1,
+        **changes,
+    }
+    r = env.http.post("/merge-jobs", headers=env.auth(), json=body)
+    assert r.status_code == 202, r.text
+    deadline = time.monotonic() + 600
+    while time.monotonic() < deadline:
+        job: dict[str, Any] = env.http.get(r.headers["location"], headers=env.auth()).json()
+        if job["status"] in ("succeeded", "failed", "cancelled"):
+            assert job["status"] == "succeeded", job
+            return job
+        time.sleep(0.2)
+    raise AssertionError(f"job did not finish: {job}")
+
+
+@pytest.fixture(scope="module")
+def merged_on_thor(module_service_env: ServiceEnv, tiny_models: TinyModels) -> dict[str, Any]:
+    """The finished job of `merge_on_thor` on the module's server (one job per test module)."""
+    return merge_on_thor(module_service_env, tiny_models)
 
 
 def _upload_parts(

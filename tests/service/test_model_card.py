@@ -1,0 +1,76 @@
+"""Model cards of a really merged model: JSON and Markdown agree with the model's rows."""
+
+from __future__ import annotations
+
+import pytest
+
+from service.cards import UNRECORDED
+
+
+@pytest.fixture(scope="module")
+def model(module_service_env, merged_on_thor) -> dict:
+    env = module_service_env
+    return env.http.get(f"/models/{merged_on_thor['model_id']}", headers=env.auth()).json()
+
+
+def card(env, ref: str, accept: str = "*/*", **params: str):
+    headers = {**env.auth(), "Accept": accept}
+    return env.http.get(f"/models/{ref}/card", headers=headers, params=params)
+
+
+def test_json_card_holds_members_weights_metrics_and_provenance(
+    module_service_env, merged_on_thor, model
+) -> None:
+    body = card(module_service_env, model["id"]).json()
+    assert body["model"]["id"] == model["id"]
+    assert body["model"]["job_id"] == merged_on_thor["id"]
+    members = {m["checkpoint_id"]: m for m in body["members"]}
+    assert list(members) == model["lineage"]["checkpoint_ids"]
+    assert {m["domain"] for m in members.values()} == {"eth", "hotel", "zara1"}
+    assert members[model["lineage"]["checkpoint_ids"][1]]["selection"] == "best_fde"
+    labels = {m["checkpoint_id"]: m["label"] for m in body["members"]}
+    assert body["weights"]["by_member"] == {
+        labels[checkpoint_id]: per_group for checkpoint_id, per_group in model["weights"].items()
+    }
+    assert body["weights"]["groups"] == sorted({"ego", "surr", "inter", "else"})
+    test = body["evaluation"]["target_test"]
+    recorded = model["metrics"].get("target_test", model["metrics"])
+    assert test["planners"]["merged"] == recorded["merged"]
+    assert test["samples"] == recorded["samples"] > 0
+    assert body["best_member"]["checkpoint_id"] in members
+    assert body["budget"]["params"]["epochs"] == 1 and body["budget"]["members"] == 3
+    assert "ETH" in members[model["lineage"]["checkpoint_ids"][0]]["source"]
+    assert body["target"]["name"] == "thor1" and body["target"]["licence"] == UNRECORDED
+
+
+def test_markdown_by_accept_header_and_by_query(module_service_env, model) -> None:
+    env = module_service_env
+    by_accept = card(env, model["id"], accept="text/markdown")
+    assert by_accept.headers["content-type"].startswith("text/markdown")
+    by_query = card(env, model["id"], format="markdown")
+    assert by_accept.text == by_query.text
+    text = by_accept.text
+    assert text.startswith(f"# Model card: {model['id']}")
+    for heading in ("## Members", "## Learned merge weights", "## Evaluation on the target"):
+        assert heading in text
+    merged_ade = model["metrics"].get("target_test", model["metrics"])["merged"]["ade"]
+    assert "| test | merged | " in text and f"{merged_ade:.4g}" in text
+    assert "| eth | pool member | ETH (BIWI)" in text
+    assert card(env, model["id"], format="json").json()["model"]["id"] == model["id"]
+
+
+def test_named_card_and_bad_format(module_service_env, model) -> None:
+    env = module_service_env
+    env.http.put(f"/models/{model['id']}/name", headers=env.auth(), json={"name": "thor-site"})
+    named = card(env, "thor-site@latest").json()
+    assert named["model"]["ref"] == "thor-site@1"
+    r = card(env, model["id"], format="pdf")
+    assert (r.status_code, r.json()["code"]) == (422, "validation_error")
+
+
+def test_admin_page_shows_the_card(module_service_env, model) -> None:
+    env = module_service_env
+    r = env.http.get("/admin/ui", headers=env.admin, params={"model": model["id"]})
+    assert r.status_code == 200, r.text
+    assert "Model card of" in r.text and "<svg" in r.text
+    assert "Data: provenance and licence" in r.text and "thor1" in r.text

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import math
 
-from immp_core.data.domains import SPLITS, split_tracks
+from immp_core.data.domains import SPLITS
 from immp_core.data.readers.table import read_table
+from immp_core.data.sample_counts import count_split_samples
 from service.errors import InvalidInputError, PayloadTooLargeError
 from service.names import check_dataset_name, check_filename
 from service.stores.blobs import BlobStore
@@ -32,8 +33,8 @@ def register_dataset(
         )
     if len(data) > max_bytes:
         raise PayloadTooLargeError(f"table is {len(data)} bytes, the limit is {max_bytes}")
-    splits = split_tracks([read_table(data, fps, name)])
-    counts = {split: len(splits[split]) for split in SPLITS}
+    # Counted, not built: the cost grows with the rows, not with the frame span.
+    counts = count_split_samples([read_table(data, fps, name)])
     # Merging learns on train, selects on val and reports on test: each needs samples.
     empty = [split for split in SPLITS if counts[split] == 0]
     if empty:

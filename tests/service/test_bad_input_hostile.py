@@ -230,7 +230,46 @@ def post_table(env, table: bytes, fps: str = "25") -> httpx.Response:
     )
 
 
+def sparse_table(step: int, rows: int = 20) -> bytes:
+    """`rows` rows of two agents whose frame numbers are `step` apart (349 bytes or so)."""
+    lines = [f"{i * step},{i % 2},{0.1 * i:.1f},0.0" for i in range(rows)]
+    return ("frame,agent_id,x,y\n" + "\n".join(lines) + "\n").encode()
+
+
 TABLE_CASES: dict[str, tuple[Callable[..., httpx.Response], int, str]] = {
+    # --- frame spans: a dense grid of them was seconds of CPU, a MemoryError or a 500
+    "CSV of 20 rows spanning 10^6 frames": (
+        lambda e, t: post_table(e, sparse_table(1_000_000 // 19)),
+        422,
+        "empty_split",
+    ),
+    "CSV frame 1e13": (
+        lambda e, t: post_table(e, table_with(t, 40, 0, "1e13")),
+        422,
+        "data_format",
+    ),
+    "CSV frame 10^13 as an integer": (
+        lambda e, t: post_table(e, table_with(t, 40, 0, str(10**13))),
+        422,
+        "data_format",
+    ),
+    "CSV frame 10^18": (
+        lambda e, t: post_table(e, table_with(t, 41, 0, str(10**18))),
+        422,
+        "data_format",
+    ),
+    "CSV frame 1e18": (
+        lambda e, t: post_table(e, table_with(t, 41, 0, "1e18")),
+        422,
+        "data_format",
+    ),
+    "CSV rows 10^12 frames apart": (
+        lambda e, t: post_table(e, sparse_table(10**12)),
+        422,
+        "data_format",
+    ),
+    "fps 1e-300": (lambda e, t: post_table(e, t(1500), fps="1e-300"), 422, "data_format"),
+    "fps 1e-9": (lambda e, t: post_table(e, t(1500), fps="1e-9"), 422, "data_format"),
     "CSV x of 1e308": (
         lambda e, t: post_table(e, table_with(t, 30, 2, "1e308")),
         422,

@@ -11,8 +11,11 @@ from __future__ import annotations
 
 import codecs
 import csv
+import gc
 import math
-from collections.abc import Mapping
+import re
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -29,6 +32,22 @@ MIN_ROWS = OBS_STEPS + PRED_STEPS
 _EXACT_FLOAT_INTEGER = 2.0**53
 
 Kind = Literal["int", "float"]
+
+
+@contextmanager
+def collection_paused() -> Iterator[None]:
+    """Pause the cyclic garbage collector while a file becomes millions of small objects.
+
+    Strings, lists and tuples hold no cycles here; without the pause, collections that
+    find nothing take most of the time of a large upload (about 6x on 10^6 rows).
+    """
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
 
 
 def load_text(source: str | Path | bytes, file: str) -> str:
@@ -64,6 +83,8 @@ def whitespace_fields(text: str) -> list[tuple[int, list[str]]]:
 
 def csv_fields(text: str, file: str) -> list[tuple[int, list[str]]]:
     """(line number, fields) of every non-blank CSV record, fields stripped of spaces."""
+    if not _NEEDS_CSV_MODULE.search(text):
+        return _plain_csv_fields(text)
     reader = csv.reader(_lines(text), strict=True)
     numbered = []
     start = 1
@@ -74,6 +95,25 @@ def csv_fields(text: str, file: str) -> list[tuple[int, list[str]]]:
             start = reader.line_num + 1
     except csv.Error as error:
         raise DataFormatError(f"bad CSV quoting ({error})", file=file, line=start) from None
+    return numbered
+
+
+# Without quotes, NULs or bare carriage returns, a CSV record is one line split on commas:
+# the csv module would give the same fields, at several times the cost on large uploads.
+_NEEDS_CSV_MODULE = re.compile(r'["\x00]|\r(?!\n)')
+_SPACE = re.compile(r"[^\S\n]")
+
+
+def _plain_csv_fields(text: str) -> list[tuple[int, list[str]]]:
+    """`csv_fields` of a file with no quoting: the fields need no parser."""
+    strip = _SPACE.search(text.replace("\r\n", "\n")) is not None
+    numbered = []
+    for number, line in enumerate(_lines(text), start=1):
+        fields = line.split(",")
+        if strip:
+            fields = [field.strip() for field in fields]
+        if len(fields) > 1 or fields[0]:
+            numbered.append((number, fields))
     return numbered
 
 
@@ -92,7 +132,10 @@ class Rows:
     ) -> Rows:
         """Rows from (line number, fields) pairs; a line of the wrong width is an error."""
         width = len(columns)
-        for number, fields in numbered:
+        widths = np.fromiter(map(len, (fields for _, fields in numbered)), np.int64, len(numbered))
+        wrong = np.flatnonzero(widths != width)
+        if len(wrong):
+            number, fields = numbered[int(wrong[0])]
             if len(fields) < width:
                 raise DataFormatError(
                     f"too few fields: {len(fields)} of {width} ({', '.join(columns)})",
@@ -100,12 +143,11 @@ class Rows:
                     line=number,
                     field=columns[len(fields)],
                 )
-            if len(fields) > width:
-                raise DataFormatError(
-                    f"too many fields: {len(fields)}, expected {width} ({', '.join(columns)})",
-                    file=file,
-                    line=number,
-                )
+            raise DataFormatError(
+                f"too many fields: {len(fields)}, expected {width} ({', '.join(columns)})",
+                file=file,
+                line=number,
+            )
         lines = np.fromiter((number for number, _ in numbered), np.int64, len(numbered))
         values = tuple(zip(*(fields for _, fields in numbered), strict=True))
         return cls(file, columns, lines, values or tuple(() for _ in columns))

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from immp_core import MAX_COORDINATE
-from immp_core.data.readers.parsing import Rows, csv_fields, load_text
+from immp_core.data.readers.parsing import Rows, collection_paused, csv_fields, load_text
 from immp_core.data.tracks import Tracks
 from immp_core.errors import DataFormatError
 
@@ -27,13 +27,15 @@ ROLES = ("robot", "human")
 def read_table(source: str | Path | bytes, fps: float, name: str) -> Tracks:
     """An uploaded table as tracks; `source` is a path or the file's bytes, `name` its name."""
     fps = _check_fps(fps, name)
-    numbered = csv_fields(load_text(source, name), name)
-    if not numbered:
-        raise DataFormatError("empty file", file=name)
-    header_line, header = numbered[0]
-    columns = _check_header(header, header_line, name)
-    rows = Rows.build(numbered[1:], columns, name)
-    values = rows.convert({"frame": "int", "agent_id": "int", "x": "float", "y": "float"})
+    with collection_paused():
+        numbered = csv_fields(load_text(source, name), name)
+        if not numbered:
+            raise DataFormatError("empty file", file=name)
+        header_line, header = numbered[0]
+        columns = _check_header(header, header_line, name)
+        rows = Rows.build(numbered[1:], columns, name)
+        del numbered
+        values = rows.convert({"frame": "int", "agent_id": "int", "x": "float", "y": "float"})
     for column in ("x", "y"):
         far = np.abs(values[column]) > MAX_COORDINATE
         if far.any():

@@ -64,6 +64,17 @@ def chomp_collision_cost(
     threshold: float = 0.6,
     eps: float = 0.2,
 ) -> torch.Tensor:
+    """The batch mean of `chomp_collision_costs`: plan (B, T, 2), neighbours (B, K, T, 2)."""
+    return chomp_collision_costs(plan, neighbor_future, neighbor_future_mask, threshold, eps).mean()
+
+
+def chomp_collision_costs(
+    plan: torch.Tensor,
+    neighbor_future: torch.Tensor,
+    neighbor_future_mask: torch.Tensor,
+    threshold: float = 0.6,
+    eps: float = 0.2,
+) -> torch.Tensor:
     """CHOMP obstacle cost of each plan against the neighbours' future positions.
 
     With d the plan-to-neighbour distance at one step and D = d - threshold:
@@ -71,15 +82,15 @@ def chomp_collision_cost(
     With the defaults (0.6 m, 0.2 m) that is 0.7 - d below 0.6 m, (d - 0.8)^2 / 0.4
     between 0.6 and 0.8 m, and 0 from 0.8 m on: the pieces meet at 0.6 m (value 0.1,
     slope -1) and at 0.8 m (value 0, slope 0), so the cost and its gradient are
-    continuous. It is summed over the steps where the neighbour exists, maxed over
-    neighbours (the worst one; a sample without neighbours costs 0), and averaged
-    over the batch.
+    continuous. It is summed over the steps where the neighbour exists and maxed over
+    neighbours (the worst one; a plan without neighbours costs 0).
 
-    plan (B, T, 2), neighbor_future (B, K, T, 2), neighbor_future_mask (B, K, T).
+    plan (..., T, 2), neighbor_future (..., K, T, 2), neighbor_future_mask (..., K, T),
+    leading axes broadcast against each other -> (...) one cost per plan.
     """
-    if neighbor_future.shape[1] == 0:
-        return plan.new_zeros(())
-    squared = (plan.unsqueeze(1) - neighbor_future).square().sum(-1)
+    if neighbor_future.shape[-3] == 0:
+        return plan.new_zeros(torch.broadcast_shapes(plan.shape[:-2], neighbor_future.shape[:-3]))
+    squared = (plan.unsqueeze(-3) - neighbor_future).square().sum(-1)
     distance = squared.clamp_min(_MIN_SQUARED_DISTANCE).sqrt()
     depth = distance - threshold
     cost = torch.where(
@@ -89,4 +100,4 @@ def chomp_collision_cost(
     )
     per_neighbor = (cost * neighbor_future_mask.to(cost.dtype)).sum(-1)
     # Costs are >= 0, so padded neighbours (cost 0) never win the max over real ones.
-    return per_neighbor.amax(dim=1).mean()
+    return per_neighbor.amax(dim=-1)

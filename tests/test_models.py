@@ -15,14 +15,19 @@ from immp_core.data.batch import Batch, collate
 from immp_core.data.samples import SampleSet, build_samples
 from immp_core.data.tracks import Tracks, to_grid
 from immp_core.errors import UnknownNameError
-from immp_core.models import dipp, gametheoretic
+from immp_core.models import dipp, dtpp, gametheoretic
 from immp_core.models.base import ModuleGroup, Planner
 from immp_core.models.layers import MaskedHistoryEncoder
 from immp_core.models.registry import architectures, build
 
 ZARA01 = Path(__file__).resolve().parents[1] / "data/eth_ucy/files/crowds_zara01_train.txt"
 SMALL = {"hidden": 16}
-GROUP_TABLES = {"gametheoretic": gametheoretic._GROUPS, "dipp": dipp._GROUPS}
+GROUP_TABLES = {
+    "gametheoretic": gametheoretic._GROUPS,
+    "dipp": dipp._GROUPS,
+    "dtpp": dtpp._GROUPS,
+}
+BACKBONES = list(GROUP_TABLES)
 
 
 @pytest.fixture(scope="module")
@@ -75,13 +80,13 @@ def with_padding(batch: Batch, extra: int) -> Batch:
     )
 
 
-def test_registry_knows_both_backbones():
-    assert {"gametheoretic", "dipp"} <= set(architectures())
+def test_registry_knows_every_backbone():
+    assert set(BACKBONES) <= set(architectures())
     with pytest.raises(UnknownNameError):
         build("no-such-planner")
 
 
-@pytest.mark.parametrize("name", ["gametheoretic", "dipp"])
+@pytest.mark.parametrize("name", BACKBONES)
 def test_imitation_loss_is_a_checked_config_choice(name: str, batch: Batch):
     stage = build(name).stages[-1]
     losses = {}
@@ -95,7 +100,7 @@ def test_imitation_loss_is_a_checked_config_choice(name: str, batch: Batch):
         build(name, {"imitation_loss": "huber"})
 
 
-@pytest.mark.parametrize("name", ["gametheoretic", "dipp"])
+@pytest.mark.parametrize("name", BACKBONES)
 def test_every_parameter_in_exactly_one_group(name: str):
     model = build(name)
     prefixes = GROUP_TABLES[name]
@@ -137,13 +142,13 @@ def test_gametheoretic_stages_partition_the_parameters():
         model.stage_parameters("critic")
 
 
-@pytest.mark.parametrize("name", ["gametheoretic", "dipp"])
+@pytest.mark.parametrize("name", BACKBONES)
 def test_untrained_planners_plan_like_constant_velocity(name: str, batch: Batch):
     plan = build(name, SMALL)(batch)
     torch.testing.assert_close(plan, constant_velocity_plan(batch))
 
 
-@pytest.mark.parametrize("name", ["gametheoretic", "dipp"])
+@pytest.mark.parametrize("name", BACKBONES)
 def test_forward_shapes(name: str, batch: Batch):
     model = random_model(name)
     plan = model(batch)
@@ -159,7 +164,7 @@ def test_forecast_shape(batch: Batch):
     assert forecast.shape == (*batch.neighbor_past.shape[:2], 12, 2)
 
 
-@pytest.mark.parametrize("name", ["gametheoretic", "dipp"])
+@pytest.mark.parametrize("name", BACKBONES)
 def test_padded_neighbours_change_nothing(name: str, batch: Batch):
     model = random_model(name)
     with torch.no_grad():
@@ -168,7 +173,7 @@ def test_padded_neighbours_change_nothing(name: str, batch: Batch):
     torch.testing.assert_close(padded, plan, atol=1e-5, rtol=0)
 
 
-@pytest.mark.parametrize("name", ["gametheoretic", "dipp"])
+@pytest.mark.parametrize("name", BACKBONES)
 def test_masked_out_points_and_targets_change_nothing(name: str, batch: Batch):
     model = random_model(name)
     junk = replace(
@@ -226,7 +231,7 @@ def test_forecaster_stage_trains_the_forecaster(batch: Batch):
     assert all(grads[n] is None for n in model.stage_parameters("planner"))
 
 
-@pytest.mark.parametrize("name", ["gametheoretic", "dipp"])
+@pytest.mark.parametrize("name", BACKBONES)
 def test_zero_neighbours_give_finite_plans_and_gradients(name: str, samples: SampleSet):
     # Keep four egos and drop every neighbour row: collate pads each to one absent slot.
     egos = samples.subset(np.arange(4))

@@ -32,7 +32,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="STAGE=N",
         help="epochs of one stage, overriding --epochs (repeatable)",
     )
-    parser.add_argument("--interval", type=int, default=5, help="keep every C-th epoch")
+    parser.add_argument(
+        "--interval",
+        type=int,
+        default=None,
+        help="keep every C-th epoch (default: the backbone's, as in the paper: 5, DTPP 1)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of theta_0 and of training")
     parser.add_argument("--batch-size", type=int, default=128)
     parser.add_argument("--lr", type=float, default=1e-3)
@@ -48,10 +53,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    architecture_class(args.arch)  # an unknown name fails here, before any data is built
+    # An unknown name fails here, before any data is built.
+    backbone = architecture_class(args.arch)
     options = {
         "epochs": args.epochs,
-        "interval": args.interval,
+        "interval": backbone.checkpoint_interval if args.interval is None else args.interval,
         "seed": args.seed,
         "batch_size": args.batch_size,
         "lr": args.lr,

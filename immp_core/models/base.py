@@ -11,6 +11,7 @@ import torch
 from torch import nn
 
 from immp_core.data.batch import Batch
+from immp_core.errors import UnknownNameError
 
 
 class ModuleGroup(StrEnum):
@@ -35,6 +36,11 @@ class Planner(nn.Module, ABC):
     architecture: ClassVar[str]
     config_class: ClassVar[type]
     stages: ClassVar[tuple[str, ...]] = ("planner",)
+    # The paper's per-backbone settings (suppl., Tab. "checkpoint pool" and merging):
+    # pre-merging keeps every C-th epoch besides the best ADE/FDE/CR/MR checkpoints, and
+    # the merge weights learn with Adam at this rate.
+    checkpoint_interval: ClassVar[int] = 5
+    merge_lr: ClassVar[float] = 1e-3
 
     def __init__(self, config: Any) -> None:
         super().__init__()
@@ -54,6 +60,7 @@ class Planner(nn.Module, ABC):
 
     def stage_parameters(self, stage: str) -> list[str]:
         """Names of the parameters trained in `stage` (default: all)."""
+        check_stage(self, stage)
         return [name for name, _ in self.named_parameters()]
 
     def module_groups(self) -> dict[str, ModuleGroup]:
@@ -61,3 +68,18 @@ class Planner(nn.Module, ABC):
 
     def config_dict(self) -> dict[str, Any]:
         return asdict(self.config)
+
+
+def check_stage(planner: Planner, stage: str) -> None:
+    """Refuse a stage the planner does not have, naming the ones it has."""
+    if stage not in planner.stages:
+        known = ", ".join(planner.stages)
+        raise UnknownNameError(f"unknown stage '{stage}' (known: {known})")
+
+
+def group_by_prefix(groups: dict[str, ModuleGroup], parameter_name: str) -> ModuleGroup:
+    """The group of the first prefix in `groups` that starts `parameter_name`."""
+    for prefix, group in groups.items():
+        if parameter_name.startswith(prefix):
+            return group
+    raise UnknownNameError(f"no module group for parameter '{parameter_name}'")

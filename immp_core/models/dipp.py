@@ -31,10 +31,15 @@ from torch import nn
 
 from immp_core import PRED_STEPS
 from immp_core.data.batch import Batch
-from immp_core.errors import UnknownNameError
 from immp_core.losses import check_imitation_loss, chomp_collision_cost, imitation_loss
-from immp_core.models.base import ModuleGroup, Planner
-from immp_core.models.layers import MaskedHistoryEncoder, constant_velocity, zero_linear
+from immp_core.models.base import ModuleGroup, Planner, check_stage, group_by_prefix
+from immp_core.models.layers import (
+    MaskedHistoryEncoder,
+    constant_velocity,
+    encode_interaction,
+    interaction_transformer,
+    zero_linear,
+)
 from immp_core.models.limits import non_negative_float, positive_int
 from immp_core.models.registry import register
 
@@ -89,17 +94,9 @@ class Dipp(Planner):
         super().__init__(config)
         self.ego_encoder = MaskedHistoryEncoder(config.hidden)
         self.agent_encoder = MaskedHistoryEncoder(config.hidden)
-        layer = nn.TransformerEncoderLayer(
-            config.hidden,
-            config.heads,
-            config.feedforward,
-            dropout=0.0,
-            batch_first=True,
-            norm_first=True,
+        self.interaction = interaction_transformer(
+            config.hidden, config.heads, config.feedforward, config.layers
         )
-        # Nested tensors are a fast path for inference only; leaving them off keeps
-        # training and evaluation on the same code path.
-        self.interaction = nn.TransformerEncoder(layer, config.layers, enable_nested_tensor=False)
         self.plan_decoder = _decoder(config.hidden)
         self.prediction_decoder = _decoder(config.hidden)
 
@@ -107,13 +104,7 @@ class Dipp(Planner):
         """The ego plan (B, 12, 2) and the neighbours' predicted futures (B, K, 12, 2)."""
         ego = self.ego_encoder(batch.ego_past, batch.ego_past_mask)
         agents = self.agent_encoder(batch.neighbor_past, batch.neighbor_past_mask)
-        tokens = torch.cat([ego.unsqueeze(1), agents], dim=1)
-        # True marks a token to ignore; the ego token is always attended, so no
-        # query ever faces an empty key set, even with zero real neighbours.
-        padding = torch.cat(
-            [torch.zeros_like(batch.neighbor_mask[:, :1]), ~batch.neighbor_mask], dim=1
-        )
-        encoded = self.interaction(tokens, src_key_padding_mask=padding)
+        encoded = encode_interaction(self.interaction, ego, agents, batch.neighbor_mask)
         plan_steps = self.plan_decoder(encoded[:, 0]).unflatten(-1, (PRED_STEPS, 2))
         agent_steps = self.prediction_decoder(encoded[:, 1:]).unflatten(-1, (PRED_STEPS, 2))
         plan = constant_velocity(batch.ego_past, batch.ego_past_mask, PRED_STEPS)
@@ -124,8 +115,7 @@ class Dipp(Planner):
         return self.plan_and_predict(batch)[0]
 
     def loss(self, batch: Batch, stage: str) -> torch.Tensor:
-        if stage != "planner":
-            raise UnknownNameError(f"unknown stage '{stage}' (known: planner)")
+        check_stage(self, stage)
         plan, predictions = self.plan_and_predict(batch)
         imitation = imitation_loss(self.config.imitation_loss, plan, batch.ego_future)
         collision = chomp_collision_cost(plan, batch.neighbor_future, batch.neighbor_future_mask)
@@ -141,13 +131,5 @@ class Dipp(Planner):
             + self.config.prediction_weight * prediction
         )
 
-    def stage_parameters(self, stage: str) -> list[str]:
-        if stage != "planner":
-            raise UnknownNameError(f"unknown stage '{stage}' (known: planner)")
-        return [name for name, _ in self.named_parameters()]
-
     def module_group(self, parameter_name: str) -> ModuleGroup:
-        for prefix, group in _GROUPS.items():
-            if parameter_name.startswith(prefix):
-                return group
-        raise UnknownNameError(f"no module group for parameter '{parameter_name}'")
+        return group_by_prefix(_GROUPS, parameter_name)

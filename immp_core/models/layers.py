@@ -89,6 +89,34 @@ class MaskedAttention(nn.Module):
         return weights @ self.value(keys)
 
 
+def interaction_transformer(
+    hidden: int, heads: int, feedforward: int, layers: int
+) -> nn.TransformerEncoder:
+    """A pre-norm Transformer encoder over [ego, agents] tokens, without dropout."""
+    layer = nn.TransformerEncoderLayer(
+        hidden, heads, feedforward, dropout=0.0, batch_first=True, norm_first=True
+    )
+    # Nested tensors are a fast path for inference only; leaving them off keeps
+    # training and evaluation on the same code path.
+    return nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
+
+
+def encode_interaction(
+    transformer: nn.TransformerEncoder,
+    ego: torch.Tensor,
+    agents: torch.Tensor,
+    neighbor_mask: torch.Tensor,
+) -> torch.Tensor:
+    """(B, H) ego and (B, K, H) agent embeddings -> (B, 1 + K, H) tokens, ego first.
+
+    Padded agents are masked out as keys. The ego token is always attended, so no query
+    ever faces an empty key set, even with zero real neighbours.
+    """
+    tokens = torch.cat([ego.unsqueeze(1), agents], dim=1)
+    padding = torch.cat([torch.zeros_like(neighbor_mask[:, :1]), ~neighbor_mask], dim=1)
+    return transformer(tokens, src_key_padding_mask=padding)
+
+
 def zero_linear(inputs: int, outputs: int) -> nn.Linear:
     """A linear layer starting at zero: a residual head whose initial output is "no change"."""
     layer = nn.Linear(inputs, outputs)

@@ -17,7 +17,7 @@ def register(cls: type[Planner]) -> type[Planner]:
 
 def _load_builtin() -> None:
     # Importing the modules runs their @register decorators.
-    from immp_core.models import dipp, gametheoretic  # noqa: F401
+    from immp_core.models import dipp, dtpp, gametheoretic  # noqa: F401
 
 
 def architectures() -> list[str]:

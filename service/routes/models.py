@@ -1,5 +1,5 @@
-"""`GET /models[/{id}]`: merged models with their lineage, learned weights and evaluation;
-`GET /models/{id}/card`; `PUT /models/{id}/name` makes one the next version of a name."""
+"""Merged models: `GET /models[/{ref}]`, `GET /models/{ref}/card`, `GET /models/{ref}/export`,
+and `PUT /models/{id}/name`, which makes one the next version of a name."""
 
 from __future__ import annotations
 
@@ -10,14 +10,15 @@ from fastapi import APIRouter, Query, Request, Response, status
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
-from service import cards, model_names
-from service.deps import MetadataStoreDep, UserToken
+from service import cards, exports, model_names
+from service.deps import BlobStoreDep, MetadataStoreDep, UserToken
 from service.listing import ModelQueryDep
 from service.stores.metadata import MetadataStore
 from service.stores.records import ModelRecord, ModelVersionRecord
 
 router = APIRouter(tags=["models"])
 CardFormat = Literal["json", "markdown"]
+ExportFormat = Literal["safetensors", "torchscript"]
 
 
 class ModelOut(BaseModel):
@@ -104,6 +105,31 @@ def get_model_card(
     if wanted == "markdown":
         return Response(cards.card_markdown(card), media_type="text/markdown; charset=utf-8")
     return JSONResponse(card)
+
+
+@router.get(
+    "/models/{model_ref}/export",
+    response_class=Response,
+    responses={200: {"content": {"application/octet-stream": {}}}},
+)
+def export_model(
+    model_ref: str,
+    store: MetadataStoreDep,
+    blobs: BlobStoreDep,
+    _token: UserToken,
+    format: Annotated[
+        ExportFormat,
+        Query(description="safetensors (the checkpoint) or torchscript (plans on its own)"),
+    ] = "safetensors",
+) -> Response:
+    """The merged model as a file: its safetensors checkpoint or a world-frame TorchScript."""
+    model = model_names.resolve_model(store, model_ref)
+    data, filename = exports.export_model(store, blobs, model, format)
+    return Response(
+        data,
+        media_type="application/octet-stream",
+        headers={"Content-Disposition": f'attachment; filename="{filename}"'},
+    )
 
 
 @router.put(

@@ -8,6 +8,7 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 
 from service import lifecycle
+from service.auth_gate import AuthGateMiddleware
 from service.body_limit import BodyLimitMiddleware
 from service.jobs.local import LocalExecutor
 from service.metrics import MetricsMiddleware, RequestMetrics
@@ -65,10 +66,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.executor = executor
     app.state.model_cache = ModelCache()
     app.state.request_metrics = RequestMetrics()
-    # Added last is outermost: metrics also count the 413s of the body limit.
+    # Added last is outermost: metrics also count the 413s of the body limit, and a body
+    # is limited (and its token checked) before any of it is read.
     app.add_middleware(
-        BodyLimitMiddleware, max_body_bytes=settings.max_upload_bytes + FORM_OVERHEAD_BYTES
+        BodyLimitMiddleware,
+        max_form_bytes=settings.max_upload_bytes + FORM_OVERHEAD_BYTES,
+        max_other_bytes=settings.max_json_body_bytes,
+        timeout_seconds=settings.body_timeout_seconds,
     )
+    app.add_middleware(AuthGateMiddleware, store=metadata_store)
     app.add_middleware(MetricsMiddleware, metrics=app.state.request_metrics)
     install_problem_handlers(app)
     routers = (health, checkpoints, datasets, admin, admin_page, jobs, models, model_names, plan)

@@ -8,6 +8,7 @@ from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from service.auth import authenticate, require_role
+from service.auth_gate import TOKEN_STATE_KEY
 from service.settings import Settings
 from service.stores.blobs import BlobStore
 from service.stores.metadata import MetadataStore
@@ -38,7 +39,13 @@ BlobStoreDep = Annotated[BlobStore, Depends(get_blob_store)]
 Credentials = Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
 
 
-def get_user_token(store: MetadataStoreDep, credentials: Credentials) -> TokenRecord:
+def get_user_token(
+    request: Request, store: MetadataStoreDep, credentials: Credentials
+) -> TokenRecord:
+    # Requests with a body were authenticated from their headers already (auth_gate.py).
+    checked = getattr(request.state, TOKEN_STATE_KEY, None)
+    if isinstance(checked, TokenRecord):
+        return checked
     return authenticate(store, None if credentials is None else credentials.credentials)
 
 

@@ -27,6 +27,10 @@ class PayloadTooLargeError(ServiceError):
     code = "payload_too_large"
 
 
+class BodyTimeoutError(ServiceError):
+    code = "body_timeout"
+
+
 class AuthError(ServiceError):
     """Missing or unknown bearer token (401); insufficient role is code `forbidden` (403)."""
 
@@ -52,6 +56,7 @@ ERROR_STATUS: dict[str, int] = {
     "invalid_filename": 422,
     "invalid_fps": 422,
     "payload_too_large": 413,
+    "body_timeout": 408,
     "pickle_refused": 415,
     # checkpoints (core codes included)
     "invalid_checkpoint": 422,

@@ -38,6 +38,10 @@ class Settings(BaseSettings):
     database_url: str | None = None
     blob_url: str | None = None
     max_upload_bytes: int = Field(default=64 * 1024 * 1024, gt=0)
+    # Bodies that are not uploads (/plan, /merge-jobs JSON): 256 scenes fit in ~6 MB.
+    max_json_body_bytes: int = Field(default=8 * 1024 * 1024, gt=0)
+    # A body still arriving after this long is answered 408 (slow-client protection).
+    body_timeout_seconds: float = Field(default=60.0, gt=0)
     # The largest backbone a checkpoint's config may describe, checked before it is built.
     max_model_width: int = Field(default=ModelLimits.max_width, gt=0)
     max_model_depth: int = Field(default=ModelLimits.max_depth, gt=0)

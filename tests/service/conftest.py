@@ -187,9 +187,11 @@ class ServiceEnv:
 
 
 @contextmanager
-def service_running(data_dir: Path, backend: str = "sqlite") -> Iterator[ServiceEnv]:
+def service_running(
+    data_dir: Path, backend: str = "sqlite", **overrides: Any
+) -> Iterator[ServiceEnv]:
     with fresh_database(backend) as database_url:
-        settings = migrated_settings(data_dir, database_url)
+        settings = migrated_settings(data_dir, database_url, **overrides)
         app = create_app(settings)
         store = app.state.metadata_store
         admin_token, _ = create_token(store, "test-admin", Role.ADMIN)
@@ -211,6 +213,12 @@ def migrated(tmp_path: Path, backend: str) -> Iterator[Settings]:
 def service_env(tmp_path: Path, backend: str) -> Iterator[ServiceEnv]:
     with service_running(tmp_path / "immp", backend) as env:
         yield env
+
+
+@pytest.fixture
+def service_with(tmp_path: Path) -> Callable[..., Any]:
+    """`with service_with(**settings_overrides) as env:` a server with its own settings."""
+    return lambda **overrides: service_running(tmp_path / "immp-custom", **overrides)
 
 
 @pytest.fixture(scope="module")

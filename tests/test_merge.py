@@ -283,6 +283,14 @@ def test_finetune_follows_the_merge_and_never_worsens_val(theta0, pool, splits: 
     assert phases.count("finetune") >= 2 and phases.index("finetune") > phases.index("merge")
     selected = result.lineage["selected"]
     assert selected["finetune_val_ade"] <= selected["val_ade"]
+    # The merge before the fine-tune is kept: its val ADE is the merge's selected one.
+    assert result.state_before_finetune is not None
+    assert result.state_before_finetune.keys() == result.state.keys()
+    before = theta0.build_model()
+    before.load_state_dict(result.state_before_finetune)
+    assert math.isclose(evaluate(before, splits[1])["ade"], selected["val_ade"], rel_tol=1e-4)
+    merged_only = run_merge("immp", theta0, pool, *splits, {"epochs": 1, "lr": 0.05})
+    assert merged_only.state_before_finetune is None
 
 
 def test_progress_is_reported_and_cancel_stops_between_steps(theta0, pool, splits: Splits):

@@ -73,6 +73,8 @@ class MethodOutput:
     weights: dict[str, dict[str, float]] | None
     history: list[dict[str, Any]]
     selected: dict[str, Any] = field(default_factory=dict)  # e.g. the lambda picked
+    # The merge as it stood before a fine-tune changed it (None: nothing was fine-tuned).
+    before_finetune: dict[str, torch.Tensor] | None = None
 
 
 @dataclass

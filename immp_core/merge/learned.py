@@ -124,7 +124,9 @@ class LearnedMerge(MergeMethod):
 
         parameters = vectors.merge(best_weights)
         selected: dict[str, Any] = {"best_epoch": best_epoch, "val_ade": best_ade}
+        before_finetune = None
         if params["finetune_epochs"] > 0:
+            before_finetune = parameters
             model = copy.deepcopy(context.model)
             model.load_state_dict(context.full_state(parameters))
             tuned = finetune(
@@ -147,7 +149,7 @@ class LearnedMerge(MergeMethod):
             label: {group: float(best_weights[i, j]) for j, group in enumerate(vectors.groups)}
             for i, label in enumerate(context.labels)
         }
-        return MethodOutput(parameters, report, history, selected)
+        return MethodOutput(parameters, report, history, selected, before_finetune)
 
 
 register(LearnedMerge())

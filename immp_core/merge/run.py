@@ -23,6 +23,7 @@ class MergeResult:
     weights: dict[str, dict[str, float]] | None  # member label -> group -> weight
     lineage: dict[str, Any]
     history: list[dict[str, Any]]
+    state_before_finetune: dict[str, torch.Tensor] | None = None  # None: not fine-tuned
 
 
 def run_merge(
@@ -84,4 +85,5 @@ def run_merge(
         "weights": output.weights,
         "selected": output.selected,
     }
-    return MergeResult(state, output.weights, lineage, output.history)
+    before = None if output.before_finetune is None else context.full_state(output.before_finetune)
+    return MergeResult(state, output.weights, lineage, output.history, before)

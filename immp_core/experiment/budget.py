@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 # The pool is built once per target under this seed: theta_0 and each source's subset.
 POOL_SEED = 0
@@ -29,6 +30,24 @@ class Budget:
     patience: int = 6
     batch_size: int = 128
     pool: str = "all_metrics_epochs"  # which checkpoints of the pool the merges use
+
+    def merge_params(self, method: str, architecture: str) -> dict[str, Any]:
+        """The parameters `method` merges with at this budget for `architecture`.
+
+        IMMP includes the fine-tune, so it is IMMP + Finetune; a caller wanting the merge
+        alone sets `finetune_epochs` to 0. The service's merge jobs default to these.
+        """
+        params: dict[str, Any] = {"batch_size": self.batch_size}
+        if method == "immp":
+            params.update(
+                granularity="module",
+                epochs=self.merge_epochs,
+                lr=self.merge_lr,
+                patience=self.patience,
+                finetune_epochs=self.finetune_epochs,
+                finetune_lr=self.finetune_lr,
+            )
+        return params
 
     def pool_selections(self) -> tuple[str, ...] | None:
         """The selections the pool composition admits (None: all of them)."""

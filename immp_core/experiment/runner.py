@@ -213,14 +213,15 @@ def _run_seed(
     avg = ensemble_avg(per_source_best)
     record("ensemble_avg", "Ensemble-AVG", seed, avg.model, avg.inference_cost, started)
 
-    common = {"seed": seed, "batch_size": budget.batch_size}
+    common = {"seed": seed}
     for method, label in (
         ("average", "Averaging"),
         ("task_arithmetic", "Task Arithmetic"),
         ("ties", "TIES"),
     ):
         started = now()
-        merged = run_merge(method, pool.theta0, pool.members, train, val, common, device=device)
+        params = {**budget.merge_params(method, pool.theta0.architecture), **common}
+        merged = run_merge(method, pool.theta0, pool.members, train, val, params, device=device)
         record(method, label, seed, _model_with(pool, merged.state), 1, started)
 
     for granularity in granularities:
@@ -232,11 +233,11 @@ def _run_seed(
             train,
             val,
             {
+                **budget.merge_params("immp", pool.theta0.architecture),
                 **common,
                 "granularity": granularity,
-                "epochs": budget.merge_epochs,
-                "lr": budget.merge_lr,
-                "patience": budget.patience,
+                # IMMP + Finetune is its own row below, fine-tuned from this merge.
+                "finetune_epochs": 0,
             },
             device=device,
         )

@@ -136,12 +136,13 @@ def run_demo(url: str, token: str, epochs: int = 5) -> str:
     print("   " + " " * 28 + "".join(f"{g:>8s}" for g in groups))
     for checkpoint_id, weights in (model["weights"] or {}).items():
         print(f"   {labels[checkpoint_id]:28s}" + "".join(f"{weights[g]:8.3f}" for g in groups))
-    metrics = model["metrics"]
-    best = metrics["best_single"]
+    metrics = model["metrics"]["target_test"]
+    best = model["metrics"]["best_member"]
     print(f"   target test ({metrics['samples']} samples):  ADE    FDE    MR     CR")
     for name, values in (
         ("merged", metrics["merged"]),
-        (f"best single ({best['label']})", best["metrics"]),
+        ("constant velocity", metrics["constant_velocity"]),
+        (f"best member on val ({best['label']})", metrics["best_member"]),
     ):
         print(
             f"   {name:34s}{values['ade']:.3f}  {values['fde']:.3f}  {values['mr']:.3f}  "

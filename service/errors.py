@@ -19,6 +19,16 @@ class InvalidInputError(ServiceError):
     code = "invalid_input"
 
 
+class InvalidFieldError(InvalidInputError):
+    """A request field with a value the service refuses; the problem names it in `field`."""
+
+    code = "invalid_parameter"
+
+    def __init__(self, message: str, *, field: str, code: str | None = None) -> None:
+        super().__init__(message, code=code)
+        self.field = field
+
+
 class ConflictError(ServiceError):
     code = "conflict"
 
@@ -55,6 +65,7 @@ ERROR_STATUS: dict[str, int] = {
     "invalid_name": 422,
     "invalid_filename": 422,
     "invalid_fps": 422,
+    "invalid_parameter": 422,
     "payload_too_large": 413,
     "body_timeout": 408,
     "pickle_refused": 415,
@@ -77,6 +88,8 @@ ERROR_STATUS: dict[str, int] = {
     "dataset_not_found": 404,
     "model_not_found": 404,
     "job_not_found": 404,
+    "architecture_not_found": 404,
+    "merge_method_not_found": 404,
     # named models
     "invalid_model_ref": 422,
     "model_name_not_found": 404,

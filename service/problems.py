@@ -65,7 +65,10 @@ def problem(
 
 def _on_domain_error(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, ImmpError)
-    return problem(status_for(exc.code), exc.code, exc.message, instance=request.url.path)
+    # Errors about one field of the request (or of an uploaded file) name it.
+    field = getattr(exc, "field", None)
+    extra = {} if field is None else {"field": field}
+    return problem(status_for(exc.code), exc.code, exc.message, instance=request.url.path, **extra)
 
 
 def _on_validation_error(request: Request, exc: Exception) -> JSONResponse:

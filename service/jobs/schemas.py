@@ -34,10 +34,23 @@ class MergeJobIn(BaseModel):
     checkpoint_ids: list[str] | None = Field(default=None, min_length=1, max_length=MAX_POOL_SIZE)
     pool_filter: PoolFilter | None = None
     method: str = Field(default="immp", min_length=1, max_length=64)
-    granularity: str = Field(default="module", min_length=1, max_length=16)
-    epochs: int | None = Field(default=None, ge=0, le=MAX_EPOCHS)
-    finetune_epochs: int | None = Field(default=None, ge=0, le=MAX_EPOCHS)
+    granularity: str = Field(
+        default="module", min_length=1, max_length=16, description="shorthand of params.granularity"
+    )
+    epochs: int | None = Field(
+        default=None, ge=0, le=MAX_EPOCHS, description="shorthand of params.epochs"
+    )
+    finetune_epochs: int | None = Field(
+        default=None, ge=0, le=MAX_EPOCHS, description="shorthand of params.finetune_epochs"
+    )
     seed: int = Field(default=0, ge=0, le=2**31 - 1)
+    params: dict[str, Any] = Field(
+        default_factory=dict,
+        max_length=32,
+        description="any parameter the method declares (`GET /merge-methods` lists them with "
+        "their JSON schema); one not given takes the tuned budget of `immp experiment` "
+        "(`job_defaults` there)",
+    )
 
     @model_validator(mode="after")
     def _one_pool(self) -> MergeJobIn:

@@ -5,18 +5,25 @@ from __future__ import annotations
 import json
 from typing import Any
 
+from immp_core.errors import InvalidParameterError
+from immp_core.experiment.budget import Budget
 from immp_core.merge import merge_method
 from service.checkpoints import matching_init
-from service.errors import ConflictError, InvalidInputError
+from service.errors import ConflictError, InvalidFieldError, InvalidInputError
 from service.jobs.executor import JobExecutor
 from service.jobs.reporter import now
-from service.jobs.schemas import MAX_POOL_SIZE, MergeJobIn, PoolFilter
+from service.jobs.schemas import MAX_EPOCHS, MAX_POOL_SIZE, MergeJobIn, PoolFilter
 from service.stores.metadata import MAX_PAGE_SIZE, CheckpointQuery, MetadataStore
 from service.stores.records import CheckpointRecord, JobStatus, MergeJobRecord
 
 # A filter never picks these: theta_0 is not a member, and merged models are results.
 NEVER_FILTERED = ("init", "merged")
 FINISHED = (JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.CANCELLED)
+# Jobs merge at the budget `immp experiment` is tuned and reported at (one source for both).
+TUNED_BUDGET = Budget()
+# Request fields that set a method parameter of the same name (design contract).
+SHORTHANDS = ("granularity", "epochs", "finetune_epochs", "seed")
+EPOCH_PARAMETERS = ("epochs", "finetune_epochs")
 
 
 def _filtered(store: MetadataStore, architecture: str, pool: PoolFilter) -> list[CheckpointRecord]:
@@ -94,22 +101,52 @@ def _members(store: MetadataStore, request: MergeJobIn) -> list[CheckpointRecord
     return members
 
 
-def _params(request: MergeJobIn) -> dict[str, Any]:
-    """The method's resolved parameters; a given field the method does not take is refused."""
-    method = merge_method(request.method)
-    declared = {p.name for p in method.declared()}
-    params: dict[str, Any] = {"seed": request.seed}
-    for name in ("granularity", "epochs", "finetune_epochs"):
+def job_defaults(method: str, architecture: str) -> dict[str, Any]:
+    """Every parameter of a job of `method` given none: the tuned budget's, else the method's."""
+    plugin = merge_method(method)
+    declared = {p.name for p in plugin.declared()}
+    tuned = TUNED_BUDGET.merge_params(method, architecture)
+    return plugin.resolve({name: value for name, value in tuned.items() if name in declared})
+
+
+def _given(request: MergeJobIn) -> dict[str, Any]:
+    """`params` with the top-level shorthands folded in (the two may not disagree)."""
+    given = dict(request.params)
+    for name in SHORTHANDS:
         value = getattr(request, name)
-        explicit = name in request.model_fields_set
-        if name in declared and value is not None:
-            params[name] = value
-        elif explicit and value is not None and name not in declared:
-            raise InvalidInputError(
-                f"merge method '{request.method}' takes no '{name}'",
-                code="invalid_parameter",
+        if name not in request.model_fields_set or value is None:
+            continue
+        if name in given and given[name] != value:
+            raise InvalidFieldError(
+                f"'{name}' is {value!r} but 'params.{name}' is {given[name]!r}; give one",
+                field=name,
             )
-    return method.resolve(params)
+        given[name] = value
+    return given
+
+
+def _params(request: MergeJobIn) -> dict[str, Any]:
+    """The method's resolved parameters: each given one checked, the rest the tuned budget's."""
+    method = merge_method(request.method)
+    declared = {p.name: p for p in method.declared()}
+    given = _given(request)
+    for name, value in given.items():
+        field = name if name in SHORTHANDS and name not in request.params else f"params.{name}"
+        if name not in declared:
+            raise InvalidFieldError(
+                f"merge method '{request.method}' takes no '{name}' "
+                f"(it takes: {', '.join(declared)})",
+                field=field,
+            )
+        try:
+            checked = declared[name].check(value)
+        except InvalidParameterError as exc:
+            raise InvalidFieldError(exc.message, field=field) from exc
+        if name in EPOCH_PARAMETERS and checked > MAX_EPOCHS:
+            raise InvalidFieldError(
+                f"parameter '{name}' must be at most {MAX_EPOCHS}, not {checked}", field=field
+            )
+    return method.resolve({**job_defaults(request.method, request.architecture), **given})
 
 
 def submit_job(store: MetadataStore, executor: JobExecutor, request: MergeJobIn) -> MergeJobRecord:

@@ -7,7 +7,7 @@ and the blob store, and it writes every outcome, including its own failure, to t
 
 from __future__ import annotations
 
-import math
+import time
 import traceback
 from dataclasses import dataclass
 from typing import Any
@@ -18,8 +18,8 @@ from immp_core.data.readers.table import read_table
 from immp_core.data.samples import SampleSet
 from immp_core.device import resolve_device
 from immp_core.errors import ImmpError, OperationCancelledError
-from immp_core.evaluate import evaluate
 from immp_core.merge import MergeResult, run_merge
+from service.jobs.evaluation import evaluate_job
 from service.jobs.reporter import JobReporter, now
 from service.stores.blobs import BlobStore, blob_store_for_url, sha256_hex
 from service.stores.metadata import MetadataStore, metadata_store_for_url
@@ -31,9 +31,8 @@ from service.stores.records import (
     NewModel,
 )
 
-# Share of the progress bar the merge itself takes; evaluation on the test split follows.
+# Share of the progress bar the merge itself takes; the evaluation follows.
 MERGE_SHARE = 0.9
-BEST_SINGLE_RULE = "the pool member with the lowest target-test ADE"
 
 
 @dataclass
@@ -57,12 +56,15 @@ def run_job(store: MetadataStore, blobs: BlobStore, job_id: str, parent_pid: int
     with JobReporter(store, job_id, parent_pid) as reporter:
         try:
             reporter.log(f"attempt {job.attempts}: loading the pool and the target dataset")
+            phase = time.perf_counter()
             inputs = load_inputs(store, blobs, job.request)
             counts = {split: len(samples) for split, samples in inputs.splits.items()}
             reporter.log(
-                f"merging {len(inputs.members)} checkpoints with '{job.request['method']}' "
+                f"loaded in {time.perf_counter() - phase:.1f} s; merging "
+                f"{len(inputs.members)} checkpoints with '{job.request['method']}' "
                 f"on {counts['train']} train / {counts['val']} val samples"
             )
+            phase = time.perf_counter()
             result = run_merge(
                 job.request["method"],
                 inputs.theta0,
@@ -74,17 +76,28 @@ def run_job(store: MetadataStore, blobs: BlobStore, job_id: str, parent_pid: int
                 should_stop=reporter.should_stop,
                 device=resolve_device(None),
             )
-            reporter.log(f"merged; evaluating on {counts['test']} target test samples")
-            metrics = compare_on_test(inputs, result)
+            reporter.log(
+                f"merged in {time.perf_counter() - phase:.1f} s; evaluating it, constant "
+                f"velocity and the val-chosen best member on {counts['val']} val / "
+                f"{counts['test']} test samples"
+            )
+            phase = time.perf_counter()
+            evaluation = evaluate_job(
+                inputs.theta0, inputs.member_ids, inputs.members, inputs.splits, result
+            )
+            evaluated_s = time.perf_counter() - phase
+            metrics = {**evaluation, "history": result.history}
             if store.get_job(job_id).status is JobStatus.CANCELLED:
                 raise OperationCancelledError("cancelled after merging, before registering")
             reporter.check_parent()
-            model = register_model(store, blobs, job_id, inputs, result, metrics)
-            merged, best = metrics["target_test"]["merged"], metrics["target_test"]["best_single"]
+            model = register_model(store, blobs, job_id, inputs, result, evaluation)
+            test = evaluation["target_test"]
             reporter.progress(1.0, reporter.loss)
             reporter.log(
-                f"registered model {model.id}: target-test ADE {merged['ade']:.3f} vs best "
-                f"single checkpoint {best['metrics']['ade']:.3f}"
+                f"evaluated in {evaluated_s:.1f} s; registered model {model.id}: "
+                f"target-test ADE {test['merged']['ade']:.3f}, "
+                f"constant velocity {test['constant_velocity']['ade']:.3f}, best member "
+                f"(chosen on val) {test['best_member']['ade']:.3f}"
             )
             store.update_job(
                 job_id,
@@ -130,46 +143,13 @@ def _load(store: MetadataStore, blobs: BlobStore, checkpoint_id: str) -> Checkpo
     return load_checkpoint(blobs.get(store.get_checkpoint(checkpoint_id).blob_key))
 
 
-def _finite(metrics: dict[str, float]) -> dict[str, float]:
-    # JSON (and the checkpoint header) hold finite numbers only.
-    return {key: float(value) for key, value in metrics.items() if math.isfinite(value)}
-
-
-def compare_on_test(inputs: JobInputs, result: MergeResult) -> dict[str, Any]:
-    """Target-test metrics of the merged model and of every pool member, best single named."""
-    test = inputs.splits["test"]
-    merged_model = inputs.theta0.build_model()
-    merged_model.load_state_dict(result.state)
-    merged = _finite(evaluate(merged_model, test))
-    singles = {
-        checkpoint_id: _finite(evaluate(ckpt.build_model(), test))
-        for checkpoint_id, ckpt in zip(inputs.member_ids, inputs.members, strict=True)
-    }
-    best_id = min(singles, key=lambda checkpoint_id: singles[checkpoint_id].get("ade", math.inf))
-    labels = [member["label"] for member in result.lineage["members"]]
-    return {
-        "target_test": {
-            "samples": len(test),
-            "merged": merged,
-            "best_single": {
-                "checkpoint_id": best_id,
-                "label": labels[inputs.member_ids.index(best_id)],
-                "rule": BEST_SINGLE_RULE,
-                "metrics": singles[best_id],
-            },
-            "members": singles,
-        },
-        "history": result.history,
-    }
-
-
 def register_model(
     store: MetadataStore,
     blobs: BlobStore,
     job_id: str,
     inputs: JobInputs,
     result: MergeResult,
-    metrics: dict[str, Any],
+    evaluation: dict[str, Any],
 ) -> ModelRecord:
     """The merged state as a `merged` checkpoint (blob, then row), then its model row."""
     labels = [member["label"] for member in result.lineage["members"]]
@@ -193,7 +173,7 @@ def register_model(
         ],
         "weights": weights,
     }
-    merged_metrics = metrics["target_test"]["merged"]
+    merged_metrics = evaluation["target_test"]["merged"]
     meta = CheckpointMeta(
         component=inputs.members[0].meta.component,
         domain=inputs.dataset.name,
@@ -229,6 +209,6 @@ def register_model(
             job_id=job_id,
             lineage=lineage,
             weights=weights,
-            metrics=metrics["target_test"],
+            metrics=evaluation,
         )
     )

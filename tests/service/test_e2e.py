@@ -88,6 +88,7 @@ def test_pool_upload_merge_plan_and_listing(service_env, trained_pool) -> None:
             "target_dataset_id": dataset["id"],
             "pool_filter": {"domains": list(SOURCES), "selections": ["best_ade", "epoch"]},
             "epochs": 2,
+            "finetune_epochs": 0,
             "seed": 0,
         },
     )
@@ -104,9 +105,9 @@ def test_pool_upload_merge_plan_and_listing(service_env, trained_pool) -> None:
 
     model = env.http.get(f"/models/{job['model_id']}", headers=env.auth()).json()
     assert set(model["weights"]) == set(job["request"]["checkpoint_ids"])
-    merged = model["metrics"]["merged"]
-    best = model["metrics"]["best_single"]["metrics"]
-    assert math.isfinite(merged["ade"]) and math.isfinite(best["ade"])
+    test_metrics = model["metrics"]["target_test"]
+    for name in ("merged", "constant_velocity", "best_member"):
+        assert math.isfinite(test_metrics[name]["ade"]), name
 
     scenes = [scene_at(table, fraction)[0] for fraction in (0.82, 0.9, 0.95)]
     r = env.http.post("/plan", headers=env.auth(), json={"model_id": model["id"], "scenes": scenes})

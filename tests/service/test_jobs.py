@@ -4,11 +4,19 @@ from __future__ import annotations
 
 import math
 import time
+from typing import Any
 
 import pytest
 from conftest import BACKENDS
 
-from immp_core.checkpoints import Checkpoint
+from immp_core.baselines.constant_velocity import constant_velocity_plan
+from immp_core.checkpoints import Checkpoint, load_checkpoint
+from immp_core.data.domains import split_tracks
+from immp_core.data.readers.table import read_table
+from immp_core.evaluate import evaluate
+from immp_core.experiment.budget import Budget
+from immp_core.merge import merge_method, merge_methods
+from immp_core.merge.registry import MethodParameter
 from service.demo import THOR_FPS, scene_at, thor_table
 
 # Every test here runs on SQLite and on PostgreSQL.
@@ -65,6 +73,7 @@ def job_body(pool: dict[str, str], **changes) -> dict:
         "target_dataset_id": pool["dataset"],
         "checkpoint_ids": [pool["eth"], pool["hotel"], pool["zara1"]],
         "epochs": 1,
+        "finetune_epochs": 0,
         **changes,
     }
 
@@ -149,7 +158,7 @@ def test_mixed_theta0_is_refused(module_service_env, pool, upload_parts) -> None
     assert (r.status_code, r.json()["code"]) == (422, "incompatible_checkpoints")
 
 
-def test_job_runs_to_a_model_that_plans(module_service_env, pool) -> None:
+def test_job_runs_to_a_model_that_plans(module_service_env, pool, tiny_models) -> None:
     env = module_service_env
     r = env.http.post(
         "/merge-jobs",
@@ -181,12 +190,10 @@ def test_job_runs_to_a_model_that_plans(module_service_env, pool) -> None:
     assert model["lineage"]["target_dataset_id"] == pool["dataset"]
     assert set(model["weights"]) == set(member_ids)
     assert all(set(groups) == GROUPS for groups in model["weights"].values())
-    test_metrics = model["metrics"]
-    assert test_metrics == job["metrics"]["target_test"]
-    assert set(test_metrics["members"]) == set(member_ids)
-    best = test_metrics["best_single"]
-    assert best["metrics"]["ade"] == min(m["ade"] for m in test_metrics["members"].values())
-    assert {"ade", "fde", "mr", "cr"} <= set(test_metrics["merged"])
+    # The model shows the job's evaluation (the job adds the training history).
+    assert model["metrics"] == {k: v for k, v in job["metrics"].items() if k != "history"}
+    assert {"ade", "fde", "mr", "cr"} <= set(model["metrics"]["target_test"]["merged"])
+    check_evaluation(model["metrics"], pool, tiny_models, merged_file(env, model))
 
     # The merged weights are a checkpoint of selection "merged" in the same registry.
     merged = env.http.get(f"/checkpoints/{model['checkpoint_id']}", headers=env.auth()).json()
@@ -217,7 +224,9 @@ def test_job_runs_to_a_model_that_plans(module_service_env, pool) -> None:
 def test_closed_form_method_has_no_learned_weights(module_service_env, pool) -> None:
     env = module_service_env
     r = env.http.post(
-        "/merge-jobs", headers=env.auth(), json=job_body(pool, method="average", epochs=None)
+        "/merge-jobs",
+        headers=env.auth(),
+        json=job_body(pool, method="average", epochs=None, finetune_epochs=None),
     )
     assert r.status_code == 202, r.text
     job = wait_for(env, r.json()["id"], finished)
@@ -301,3 +310,144 @@ def test_mixed_configs_are_refused_at_upload_and_submit(
     job = env.app.state.metadata_store.get_job(r.json()["id"])
     assert job.request["theta0_checkpoint_id"] == ids["mse_init"]
     assert wait_for(env, job.id, finished)["status"] == "succeeded"
+
+
+def merged_file(env, model: dict) -> Checkpoint:
+    r = env.http.get(f"/checkpoints/{model['checkpoint_id']}/file", headers=env.auth())
+    assert r.status_code == 200
+    return load_checkpoint(r.content)
+
+
+def check_evaluation(metrics: dict, pool: dict, tiny_models, merged: Checkpoint) -> None:
+    """Every figure of a job's evaluation, recomputed here from the uploaded table and files."""
+    splits = split_tracks([read_table(thor_table(), THOR_FPS, "thor1")])
+    members = {
+        pool["eth"]: tiny_models.member("eth", "best_ade"),
+        pool["hotel"]: tiny_models.member("hotel", "best_fde"),
+        pool["zara1"]: tiny_models.member("zara1", "epoch", 5),
+    }
+    val_ade = {i: evaluate(m.build_model(), splits["val"])["ade"] for i, m in members.items()}
+    assert metrics["members_val_ade"] == pytest.approx(val_ade, rel=1e-5)
+    best_id = min(val_ade, key=val_ade.__getitem__)
+    assert metrics["best_member"]["checkpoint_id"] == best_id  # chosen on VAL
+    merged_model = merged.build_model()
+    for split in ("val", "test"):
+        figures = metrics[f"target_{split}"]
+        assert figures["samples"] == len(splits[split])
+        expected = {
+            "merged": evaluate(merged_model, splits[split]),
+            "constant_velocity": evaluate(constant_velocity_plan, splits[split]),
+            "best_member": evaluate(members[best_id].build_model(), splits[split]),
+        }
+        for name, values in expected.items():
+            assert figures[name]["ade"] == pytest.approx(values["ade"], rel=1e-5), (split, name)
+        # The job fine-tuned: the merge before it is evaluated too, and it is another model.
+        assert math.isfinite(figures["merged_before_finetune"]["ade"])
+        cv_ade = figures["constant_velocity"]["ade"]
+        assert figures["change_vs"]["constant_velocity"] == pytest.approx(
+            figures["merged"]["ade"] / cv_ade - 1
+        )
+        assert set(figures["change_vs"]) == {
+            "merged_before_finetune",
+            "constant_velocity",
+            "best_member",
+        }
+
+
+def submitted_params(env, body: dict) -> dict[str, Any]:
+    """The parameters a queued job will merge with; the job is cancelled straight away."""
+    r = env.http.post("/merge-jobs", headers=env.auth(), json=body)
+    assert r.status_code == 202, r.text
+    job_id = r.json()["id"]
+    params = env.app.state.metadata_store.get_job(job_id).request["params"]
+    env.http.post(f"/merge-jobs/{job_id}/cancel", headers=env.auth())
+    return params
+
+
+def test_defaults_are_the_tuned_budget(module_service_env, pool) -> None:
+    env = module_service_env
+    body = job_body(pool)
+    del body["epochs"], body["finetune_epochs"]
+    params = submitted_params(env, body)
+    tuned = Budget().merge_params("immp", "gametheoretic")
+    assert params == merge_method("immp").resolve({**tuned, "seed": 0})
+    # The budget differs from the method's own defaults (it fine-tunes, among others).
+    assert params["finetune_epochs"] > 0
+    assert params != merge_method("immp").resolve({"seed": 0})
+    # A closed-form method takes the budget's batch size and its own defaults.
+    body = {**body, "method": "ties"}
+    assert submitted_params(env, body) == merge_method("ties").resolve(
+        {"batch_size": Budget().batch_size}
+    )
+
+
+def other_value(parameter: MethodParameter) -> Any:
+    """A valid value of `parameter` that is not its default."""
+    if parameter.choices:
+        return next(c for c in parameter.choices if c != parameter.default)
+    if parameter.kind == "floats":
+        return [0.5, 0.25]
+    if parameter.kind == "int":
+        return int(parameter.default or parameter.minimum or 0) + 1
+    return float(parameter.default or 1.0) / 2
+
+
+def bad_value(parameter: MethodParameter) -> Any:
+    """A value `parameter` refuses."""
+    if parameter.kind == "str":
+        return "no-such-choice" if parameter.choices else 42
+    if parameter.kind == "floats":
+        return []
+    return -1 if parameter.minimum is not None and parameter.minimum >= 0 else "many"
+
+
+DECLARED = [(m, p) for m in merge_methods() for p in merge_method(m).declared()]
+
+
+@pytest.mark.parametrize("method", merge_methods())
+def test_every_declared_parameter_is_settable(module_service_env, pool, method) -> None:
+    env = module_service_env
+    chosen = {p.name: other_value(p) for p in merge_method(method).declared()}
+    body = job_body(pool, method=method, params=chosen)
+    del body["epochs"], body["finetune_epochs"]
+    assert submitted_params(env, body) == merge_method(method).resolve(chosen)
+
+
+@pytest.mark.parametrize(
+    ("method", "parameter"), DECLARED, ids=[f"{m}-{p.name}" for m, p in DECLARED]
+)
+def test_a_bad_parameter_is_refused_naming_it(module_service_env, pool, method, parameter) -> None:
+    env = module_service_env
+    before = env.snapshot()["rows"]["merge_jobs"]
+    body = job_body(pool, method=method, params={parameter.name: bad_value(parameter)})
+    del body["epochs"], body["finetune_epochs"]
+    r = env.http.post("/merge-jobs", headers=env.auth(), json=body)
+    assert r.status_code == 422, r.text
+    assert r.headers["content-type"] == "application/problem+json"
+    assert (r.json()["code"], r.json()["field"]) == (
+        "invalid_parameter",
+        f"params.{parameter.name}",
+    )
+    assert env.snapshot()["rows"]["merge_jobs"] == before
+
+
+@pytest.mark.parametrize(
+    ("changes", "field"),
+    [
+        ({"params": {"colour": "blue"}}, "params.colour"),
+        ({"method": "average", "params": {"lr": 0.1}}, "params.lr"),
+        ({"epochs": 2, "params": {"epochs": 3}}, "epochs"),
+        ({"params": {"finetune_epochs": 10**6}}, "params.finetune_epochs"),
+        ({"method": "average", "epochs": 3}, "epochs"),
+    ],
+)
+def test_unknown_conflicting_or_huge_parameters_are_refused(
+    module_service_env, pool, changes, field
+) -> None:
+    env = module_service_env
+    body = {**job_body(pool), "finetune_epochs": None, **changes}
+    if body.get("method") == "average":
+        body.pop("finetune_epochs")
+    r = env.http.post("/merge-jobs", headers=env.auth(), json=body)
+    assert r.status_code == 422, r.text
+    assert (r.json()["code"], r.json()["field"]) == ("invalid_parameter", field)

@@ -1,0 +1,88 @@
+"""What a job's metrics say: the merged model beside what the user could have had instead.
+
+On both target val and test: the merged planner, the merge before its fine-tune (when
+there was one), constant velocity (doing nothing clever) and the pool's best member.
+The best member is chosen on target VAL, never on test, so its test figure is one a user
+could really have got; `change_vs` gives the merged ADE relative to each alternative.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import torch
+
+from immp_core.baselines.constant_velocity import constant_velocity_plan
+from immp_core.checkpoints import Checkpoint
+from immp_core.data.samples import SampleSet
+from immp_core.evaluate import PlanFunction, evaluate
+from immp_core.merge import MergeResult
+from immp_core.models.base import Planner
+
+BEST_MEMBER_RULE = "the pool member with the lowest target-val ADE"
+EVALUATED_SPLITS = ("val", "test")
+
+
+def _finite(metrics: dict[str, float]) -> dict[str, float]:
+    # JSON (and the checkpoint header) hold finite numbers only.
+    return {key: float(value) for key, value in metrics.items() if math.isfinite(value)}
+
+
+def _model(theta0: Checkpoint, state: Mapping[str, torch.Tensor]) -> Planner:
+    model = theta0.build_model()
+    model.load_state_dict(state)
+    return model
+
+
+def _relative(merged: float, other: float | None) -> float | None:
+    if other is None or not math.isfinite(merged) or not math.isfinite(other) or other == 0:
+        return None
+    return merged / other - 1.0
+
+
+def evaluate_job(
+    theta0: Checkpoint,
+    member_ids: Sequence[str],
+    members: Sequence[Checkpoint],
+    splits: Mapping[str, SampleSet],
+    result: MergeResult,
+) -> dict[str, Any]:
+    """`{"best_member", "target_val", "target_test"}` of a finished merge (JSON-ready)."""
+    labels = [member["label"] for member in result.lineage["members"]]
+    member_val = [_finite(evaluate(member.build_model(), splits["val"])) for member in members]
+    best = min(range(len(members)), key=lambda i: member_val[i].get("ade", math.inf))
+    candidates: dict[str, Planner | PlanFunction] = {"merged": _model(theta0, result.state)}
+    if result.state_before_finetune is not None:
+        candidates["merged_before_finetune"] = _model(theta0, result.state_before_finetune)
+    candidates["constant_velocity"] = constant_velocity_plan
+    best_model = members[best].build_model()
+    evaluation: dict[str, Any] = {
+        "best_member": {
+            "checkpoint_id": member_ids[best],
+            "label": labels[best],
+            "rule": BEST_MEMBER_RULE,
+        },
+        "members_val_ade": {
+            checkpoint_id: metrics.get("ade")
+            for checkpoint_id, metrics in zip(member_ids, member_val, strict=True)
+        },
+    }
+    for split in EVALUATED_SPLITS:
+        samples = splits[split]
+        scores = {name: _finite(evaluate(model, samples)) for name, model in candidates.items()}
+        scores["best_member"] = (
+            member_val[best] if split == "val" else _finite(evaluate(best_model, samples))
+        )
+        merged_ade = scores["merged"].get("ade", math.nan)
+        evaluation[f"target_{split}"] = {
+            "samples": len(samples),
+            **scores,
+            "change_vs": {
+                name: _relative(merged_ade, scores[name].get("ade"))
+                for name in scores
+                if name != "merged"
+            },
+        }
+    return evaluation

@@ -19,6 +19,7 @@ from service.routes import (
     admin_page,
     checkpoints,
     datasets,
+    discovery,
     health,
     jobs,
     model_names,
@@ -77,7 +78,18 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(AuthGateMiddleware, store=metadata_store)
     app.add_middleware(MetricsMiddleware, metrics=app.state.request_metrics)
     install_problem_handlers(app)
-    routers = (health, checkpoints, datasets, admin, admin_page, jobs, models, model_names, plan)
+    routers = (
+        health,
+        checkpoints,
+        datasets,
+        discovery,
+        admin,
+        admin_page,
+        jobs,
+        models,
+        model_names,
+        plan,
+    )
     for module in routers:
         app.include_router(module.router)
     return app

@@ -374,6 +374,7 @@ def merge_on_thor(env: ServiceEnv, models: TinyModels, **changes: Any) -> dict[s
         "target_dataset_id": r.json()["id"],
         "checkpoint_ids": ids[1:],
         "epochs": 1,
+        "finetune_epochs": 0,  # the default budget fine-tunes; one epoch of merging is enough here
         **changes,
     }
     r = env.http.post("/merge-jobs", headers=env.auth(), json=body)

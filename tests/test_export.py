@@ -12,7 +12,11 @@ from immp_core.export import to_torchscript
 from immp_core.models.registry import build
 from immp_core.planning import Scene, plan_world
 
-CONFIGS = {"gametheoretic": {"hidden": 8}, "dipp": {"hidden": 8, "heads": 2, "feedforward": 16}}
+CONFIGS = {
+    "gametheoretic": {"hidden": 8},
+    "dipp": {"hidden": 8, "heads": 2, "feedforward": 16},
+    "dtpp": {"hidden": 8, "heads": 2, "feedforward": 16},
+}
 
 
 def perturbed(architecture: str):

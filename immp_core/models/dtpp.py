@@ -265,7 +265,8 @@ class Tree:
     def plan(self) -> torch.Tensor:
         """(B, 12, 2) the cheapest leaf."""
         best = self.cost.argmin(dim=-1)
-        return self.leaves[torch.arange(len(best), device=best.device), best]
+        # shape[0], not len(): a traced export must not fix the batch size.
+        return self.leaves[torch.arange(best.shape[0], device=best.device), best]
 
 
 # Parameter-name prefix -> module group (IMMP suppl. B: robot, human, interaction, else).

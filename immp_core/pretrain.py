@@ -80,6 +80,7 @@ def pretrain_domain(
     `max_train_samples` trains on a seeded random subset (quick runs). Returns the files
     written, theta_0 first.
     """
+    device = resolve_device(device)  # an unusable device is refused before the data is read
     return pretrain_on_samples(
         architecture,
         domain,

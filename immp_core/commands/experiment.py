@@ -57,7 +57,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default="displacement",
         help="the backbone's imitation term (ablation: 'mse' is the reference's)",
     )
-    parser.add_argument("--device", default=None)
+    parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if any)")
     parser.set_defaults(handler=experiment)
 
 

@@ -65,6 +65,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     params = _params(args)
+    device = resolve_device(args.device)  # refused before any pool or data is read
     pool = load_pool(args.pool, domains=args.domains, selections=args.selections)
     allowed = set(sources_for(args.target))
     leaking = sorted({m.meta.domain for m in pool.members} - allowed - {SHARED_DOMAIN})
@@ -74,7 +75,6 @@ def run(args: argparse.Namespace) -> int:
             "(or are not its sources); filter them out with --domains"
         )
     train, val = load_split(args.target, "train"), load_split(args.target, "val")
-    device = resolve_device(args.device)
     with tqdm(
         total=1000,
         desc=f"merge {args.method}",

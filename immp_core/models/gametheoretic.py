@@ -153,8 +153,13 @@ class GameTheoretic(Planner):
         return self.forecaster(batch)
 
     def forward(self, batch: Batch) -> torch.Tensor:
-        # Detached: the forecaster is frozen while the planner trains.
-        return self.planner(batch, self.forecast(batch).detach())
+        # The forecaster is frozen while the planner trains and the plan never sees its
+        # gradient, so its forward is not recorded: plan and gradients are what a
+        # recorded-then-detached forecast gives, and its LSTMs run their inference
+        # kernels, about half the time of a recorded forward (README, "Benchmarks").
+        with torch.no_grad():
+            forecast = self.forecast(batch)
+        return self.planner(batch, forecast)
 
     def loss(self, batch: Batch, stage: str) -> torch.Tensor:
         if stage == "forecaster":
@@ -165,13 +170,14 @@ class GameTheoretic(Planner):
                 batch.neighbor_future_mask,
             )
         if stage == "planner":
-            plan = self(batch)
-            imitation = imitation_loss(self.config.imitation_loss, plan, batch.ego_future)
-            collision = chomp_collision_cost(
-                plan, batch.neighbor_future, batch.neighbor_future_mask
-            )
-            return imitation + self.config.collision_weight * collision
+            return self.planning_loss(batch, self(batch))
         raise UnknownNameError(f"unknown stage '{stage}' (known: {', '.join(self.stages)})")
+
+    def planning_loss(self, batch: Batch, plan: torch.Tensor) -> torch.Tensor:
+        """The planner stage's objective (L_total) of a given plan (B, 12, 2)."""
+        imitation = imitation_loss(self.config.imitation_loss, plan, batch.ego_future)
+        collision = chomp_collision_cost(plan, batch.neighbor_future, batch.neighbor_future_mask)
+        return imitation + self.config.collision_weight * collision
 
     def stage_parameters(self, stage: str) -> list[str]:
         if stage not in self.stages:

@@ -348,6 +348,12 @@ def register_merged_model(env: ServiceEnv, models: TinyModels, seed: int = 0) ->
     return str(record.id)
 
 
+@pytest.fixture(scope="session")
+def register_model() -> Callable[..., str]:
+    """`register_merged_model` for test modules (they cannot import conftest by name in CI)."""
+    return register_merged_model
+
+
 def merge_on_thor(env: ServiceEnv, models: TinyModels, **changes: Any) -> dict[str, Any]:
     """A real one-epoch IMMP job over three tiny members for the THÖR run; its finished row."""
     from service.demo import THOR_FPS, thor_table

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import pytest
 
-from tests.service.conftest import register_merged_model
-
 # A walker going +x at 1 m per 0.4 s step with one neighbour beside it.
 SCENE = {
     "ego_history": [[float(step), 0.0] for step in range(8)],
@@ -14,10 +12,10 @@ SCENE = {
 
 
 @pytest.fixture
-def two_models(service_env, tiny_models) -> tuple[str, str]:
+def two_models(service_env, tiny_models, register_model) -> tuple[str, str]:
     return (
-        register_merged_model(service_env, tiny_models, seed=1),
-        register_merged_model(service_env, tiny_models, seed=2),
+        register_model(service_env, tiny_models, seed=1),
+        register_model(service_env, tiny_models, seed=2),
     )
 
 

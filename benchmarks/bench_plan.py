@@ -31,8 +31,8 @@ from immp_core.planning import Scene, plan_world
 from immp_core.pretrain import initial_checkpoint
 from service import schema
 from service.auth import create_token
-from service.bootstrap import checkpoint_metadata
 from service.checkpoints import register_checkpoint
+from service.client import ZooClient, checkpoint_metadata
 from service.demo import scene_at, thor_table
 from service.settings import Settings
 from service.stores.blobs import blob_store_for_url
@@ -149,15 +149,13 @@ def main() -> None:
                 if time.monotonic() > deadline:
                     raise SystemExit("server did not start")
                 time.sleep(0.2)
-            headers = {"Authorization": f"Bearer {token}"}
             local = threading.local()
 
             def over_http(i: int) -> None:
-                if not hasattr(local, "client"):
-                    local.client = httpx.Client(base_url=url, headers=headers, timeout=60)
-                body = {"model_id": model_id, "scenes": [scenes_json[i % len(scenes_json)]]}
-                response = local.client.post("/plan", json=body)
-                response.raise_for_status()
+                # One ZooClient (one connection pool) per client thread, as robots would.
+                if not hasattr(local, "zoo"):
+                    local.zoo = ZooClient(url, token, timeout=60)
+                local.zoo.plan(model_id, [scenes_json[i % len(scenes_json)]])
 
             model = merged.build_model()
 

@@ -15,12 +15,13 @@ import os
 from pathlib import Path
 from typing import Any
 
-from immp_core.checkpoints import CheckpointHeader, read_header
+from immp_core.checkpoints import read_header
 from immp_core.pool import read_manifest
 from immp_core.pretrain import pretrain_domain
 from service import schema
 from service.auth import create_token
 from service.checkpoints import register_checkpoint
+from service.client import checkpoint_metadata, pool_files
 from service.settings import Settings
 from service.stores.blobs import BlobStore, blob_store_for_url
 from service.stores.metadata import MetadataStore, metadata_store_for_url
@@ -35,27 +36,6 @@ QUICK_EPOCHS = 3
 QUICK_MAX_SAMPLES = 1500
 POOL_FOLDER = "quick-pool"
 TOKEN_FILE = "admin-token"
-
-
-def checkpoint_metadata(header: CheckpointHeader) -> dict[str, Any]:
-    """The `metadata` field of `POST /checkpoints` for a checkpoint file's header."""
-    meta = header.meta
-    return {
-        "architecture": header.architecture,
-        "component": meta.component,
-        "domain": meta.domain,
-        "selection": meta.selection,
-        "epoch": meta.epoch,
-        "metrics": meta.metrics,
-        "theta0_sha256": meta.theta0_sha256,
-    }
-
-
-def pool_files(pool_dir: Path) -> list[Path]:
-    """The pool's files, theta_0 first (members need their theta_0 registered)."""
-    entries = read_manifest(pool_dir)["entries"]
-    ordered = sorted(entries, key=lambda entry: entry["selection"] != "init")
-    return [pool_dir / entry["path"] for entry in ordered]
 
 
 def build_quick_pool(pool_dir: Path) -> None:

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from service import schema
+from service import client_cli, schema
 from service.auth import create_token
 from service.settings import Settings
 from service.stores.metadata import metadata_store_for_url
@@ -109,6 +109,8 @@ def register(subparsers: Any) -> None:
     )
     demo_parser.add_argument("--epochs", type=int, default=5, help="merge-weight epochs")
     demo_parser.set_defaults(handler=_demo)
+
+    client_cli.register(subparsers)
 
 
 def _quickstart(args: argparse.Namespace) -> int:

@@ -9,11 +9,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 from pathlib import Path
 from typing import Any
 
-import httpx
 import numpy as np
 
 from immp_core import OBS_STEPS, PRED_STEPS
@@ -21,11 +19,11 @@ from immp_core.data.domains import data_root
 from immp_core.data.readers.table import read_table
 from immp_core.data.readers.thor import read_thor
 from immp_core.data.tracks import to_grid
+from service.client import ZooClient
 
 THOR_RUN = Path("thor") / "thor1" / "exp-1-run-2.csv"
 # THÖR times are seconds with two decimals: frames at 100 fps are exact integers.
 THOR_FPS = 100.0
-TERMINAL = ("succeeded", "failed", "cancelled")
 
 
 def thor_table(path: Path | None = None) -> bytes:
@@ -67,17 +65,6 @@ def _point(positions: np.ndarray, present: np.ndarray, step: int, agent: int) ->
     return positions[step, agent].tolist() if present[step, agent] else None
 
 
-def _check(response: httpx.Response) -> dict[str, Any]:
-    if response.is_error:
-        try:
-            detail = response.json().get("detail", response.text)
-        except ValueError:
-            detail = response.text
-        raise SystemExit(f"{response.request.method} {response.request.url.path}: {detail}")
-    body: dict[str, Any] = response.json()
-    return body
-
-
 def _default_token(data_dir: Path) -> str:
     path = data_dir / "admin-token"
     if not path.is_file():
@@ -86,10 +73,13 @@ def _default_token(data_dir: Path) -> str:
 
 
 def run_demo(url: str, token: str, epochs: int = 5) -> str:
-    """The walk-through; returns the merged model's id."""
-    http = httpx.Client(base_url=url, headers={"Authorization": f"Bearer {token}"}, timeout=60)
-    pool = _check(http.get("/checkpoints", params={"limit": 200}))["items"]
-    members = [c for c in pool if c["selection"] not in ("init", "merged")]
+    """The walk-through (any user token will do); returns the merged model's id."""
+    with ZooClient(url, token) as zoo:
+        return _walk(zoo, epochs)
+
+
+def _walk(zoo: ZooClient, epochs: int) -> str:
+    members = [c for c in zoo.checkpoints() if c["selection"] not in ("init", "merged")]
     if not members:
         raise SystemExit("the pool is empty: register checkpoints first (`make run` does)")
     architecture = members[0]["architecture"]
@@ -98,13 +88,7 @@ def run_demo(url: str, token: str, epochs: int = 5) -> str:
 
     table = thor_table()
     print(f"2. uploading a target recording: THÖR {THOR_RUN.name}, {len(table)} bytes of CSV")
-    dataset = _check(
-        http.post(
-            "/datasets",
-            files={"file": ("thor1.csv", table)},
-            data={"name": "thor1-demo", "fps": str(THOR_FPS)},
-        )
-    )
+    dataset = zoo.upload_dataset(table, name="thor1-demo", fps=THOR_FPS)
     print(f"   dataset {dataset['id']}: samples per split {dataset['splits']}")
 
     request = {
@@ -117,19 +101,9 @@ def run_demo(url: str, token: str, epochs: int = 5) -> str:
         "seed": 0,
     }
     print(f"3. POST /merge-jobs {json.dumps(request)}")
-    accepted = http.post("/merge-jobs", json=request)
-    job = _check(accepted)
-    location = accepted.headers["location"]
-    while job["status"] not in TERMINAL:
-        time.sleep(0.5)
-        job = _check(http.get(location))
-        loss = "" if job.get("current_loss") is None else f"  loss {job['current_loss']:.4f}"
-        print(f"\r   {job['status']:9s} {100 * job['progress']:5.1f}%{loss}   ", end="", flush=True)
-    print()
-    if job["status"] != "succeeded":
-        raise SystemExit(f"   job {job['id']} {job['status']}: {job['error']}")
+    job = zoo.watch_job(zoo.submit_job(**request)["id"])
 
-    model = _check(http.get(f"/models/{job['model_id']}"))
+    model = zoo.model(job["model_id"])
     labels = {m["checkpoint_id"]: m["label"] for m in model["lineage"]["members"]}
     print(f"4. model {model['id']}: learned merge weights per checkpoint and module group")
     groups = sorted({g for weights in (model["weights"] or {}).values() for g in weights})
@@ -150,7 +124,7 @@ def run_demo(url: str, token: str, epochs: int = 5) -> str:
         )
 
     scene, truth = scene_at(table, 0.85)
-    plan = _check(http.post("/plan", json={"model_id": model["id"], "scenes": [scene]}))["plans"][0]
+    plan = zoo.plan(model["id"], [scene])["plans"][0]
     error = float(np.mean(np.hypot(*(np.asarray(plan) - np.asarray(truth)).T)))
     print(
         f"5. POST /plan: ego at {scene['ego_history'][-1]} with {len(scene['neighbors'])} "

@@ -13,7 +13,8 @@ import torch
 from service.client import ZooClient, ZooError
 from service.errors import InvalidInputError
 from service.plan_csv import read_histories, write_plans
-from tests.service.conftest import REPO, register_merged_model
+
+REPO = Path(__file__).resolve().parents[2]
 
 # Two scenes: an ego walking +x and one neighbour; scene b's ego misses its oldest point.
 HISTORIES = "scene,agent,step,x,y\n" + "".join(
@@ -72,9 +73,11 @@ def test_client_errors_carry_the_problem_code(service_env) -> None:
     assert down.value.code == "unreachable"
 
 
-def test_cli_plans_a_csv_and_pulls_a_model(service_env, tiny_models, tmp_path: Path) -> None:
+def test_cli_plans_a_csv_and_pulls_a_model(
+    service_env, tiny_models, register_model, tmp_path: Path
+) -> None:
     env = service_env
-    model_id = register_merged_model(env, tiny_models, seed=3)
+    model_id = register_model(env, tiny_models, seed=3)
     remote = {"IMMP_URL": env.url, "IMMP_TOKEN": env.user_token}
     named = immp("model", "name", model_id, "lobby", env=remote)
     assert (named.returncode, named.stdout.strip()) == (0, "lobby@1"), named.stderr

@@ -37,3 +37,10 @@ def test_domain_generalization_trains_on_the_samples_the_pool_trained_on() -> No
         np.testing.assert_array_equal(block.ego_past, pooled.ego_past)
         np.testing.assert_array_equal(block.ego_future, pooled.ego_future)
     assert len(val) == sum(len(load_split(domain, "val")) for domain in sources)
+
+
+def test_pool_interval_is_the_budgets_unless_the_backbone_keeps_more_often() -> None:
+    # The paper's DTPP pool keeps every epoch; the others keep the budget's interval.
+    assert Budget(interval=2).pool_interval("dtpp") == 1
+    assert Budget(interval=2).pool_interval("dipp") == 2
+    assert Budget(interval=1).pool_interval("gametheoretic") == 1

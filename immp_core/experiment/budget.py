@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+from immp_core.models.registry import architecture_class
+
 # The pool is built once per target under this seed: theta_0 and each source's subset.
 POOL_SEED = 0
 POOL_COMPOSITIONS = ("best_ade", "all_metrics", "all_metrics_epochs")
@@ -16,7 +18,7 @@ class Budget:
     """Epochs, sample caps and batch size of every training in an experiment."""
 
     pretrain_epochs: int = 6  # per stage, per source (the pool is built once per target)
-    interval: int = 2  # every interval-th epoch joins the pool
+    interval: int = 2  # every interval-th epoch joins the pool (see `pool_interval`)
     max_source_samples: int = 3000  # seeded subset of each source's train split
     target_epochs: int = 30  # target-only training (best epoch on target val kept)
     merge_epochs: int = 40  # learned-merge weight epochs (early stopping on target val)
@@ -48,6 +50,15 @@ class Budget:
                 finetune_lr=self.finetune_lr,
             )
         return params
+
+    def pool_interval(self, architecture: str) -> int:
+        """The budget's interval, or the backbone's own where it keeps more often.
+
+        The paper's DTPP pool keeps every epoch (C = 1); GameTheoretic and DIPP keep every
+        5th, which at this budget's few epochs would leave one interval member, so they
+        keep the budget's.
+        """
+        return min(self.interval, architecture_class(architecture).checkpoint_interval)
 
     def pool_selections(self) -> tuple[str, ...] | None:
         """The selections the pool composition admits (None: all of them)."""

@@ -96,7 +96,7 @@ def build_pool(
             source,
             pool_dir,
             epochs=budget.pretrain_epochs,
-            interval=budget.interval,
+            interval=budget.pool_interval(architecture),
             seed=POOL_SEED,
             config=config,
             batch_size=budget.batch_size,

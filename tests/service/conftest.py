@@ -332,7 +332,7 @@ class TinyModels:
             )
             # The full config of theta_0: the core merges members of one config only.
             self._members[key] = Checkpoint(
-                TINY_ARCHITECTURE, dict(self.theta0.config), meta, state
+                self.theta0.architecture, dict(self.theta0.config), meta, state
             )
         return self._members[key]
 
@@ -376,7 +376,7 @@ def merge_on_thor(env: ServiceEnv, models: TinyModels, **changes: Any) -> dict[s
     )
     assert r.status_code == 201, r.text
     body = {
-        "architecture": TINY_ARCHITECTURE,
+        "architecture": models.theta0.architecture,
         "target_dataset_id": r.json()["id"],
         "checkpoint_ids": ids[1:],
         "epochs": 1,
@@ -429,13 +429,18 @@ def upload_parts() -> Callable[..., dict[str, Any]]:
     return _upload_parts
 
 
-@pytest.fixture(scope="session")
-def tiny_models() -> TinyModels:
+def tiny_models_of(architecture: str, config: dict[str, Any]) -> TinyModels:
+    """A seeded theta_0 of `architecture` under `config`, and members made from it."""
     torch.manual_seed(0)
-    model = build(TINY_ARCHITECTURE, TINY_CONFIG)
+    model = build(architecture, config)
     state = {k: v.detach().clone() for k, v in model.state_dict().items()}
     meta = CheckpointMeta(TINY_COMPONENT, SHARED_DOMAIN, "init", None, {}, state_sha256(state))
-    return TinyModels(Checkpoint(TINY_ARCHITECTURE, model.config_dict(), meta, state))
+    return TinyModels(Checkpoint(architecture, model.config_dict(), meta, state))
+
+
+@pytest.fixture(scope="session")
+def tiny_models() -> TinyModels:
+    return tiny_models_of(TINY_ARCHITECTURE, TINY_CONFIG)
 
 
 def eth_table_bytes(lines: int, start: int = 0) -> bytes:

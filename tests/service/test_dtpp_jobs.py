@@ -35,7 +35,7 @@ def test_dtpp_checkpoints_upload_merge_and_plan(service_env, upload_parts) -> No
     assert all(
         set(groups) == {"ego", "surr", "inter", "else"} for groups in model["weights"].values()
     )
-    assert {"ade", "fde"} <= set(model["metrics"]["merged"])
+    assert math.isfinite(job["metrics"]["target_test"]["merged"]["ade"])
 
     scene, _ = scene_at(thor_table(), 0.85)
     r = env.http.post(

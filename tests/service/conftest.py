@@ -443,6 +443,18 @@ def tiny_models() -> TinyModels:
     return tiny_models_of(TINY_ARCHITECTURE, TINY_CONFIG)
 
 
+@pytest.fixture(scope="session")
+def make_tiny_models() -> Callable[[str, dict[str, Any]], TinyModels]:
+    """`tiny_models_of` for test modules (they cannot import conftest by name in CI)."""
+    return tiny_models_of
+
+
+@pytest.fixture(scope="session")
+def merge_job_on_thor() -> Callable[..., dict[str, Any]]:
+    """`merge_on_thor` for test modules (they cannot import conftest by name in CI)."""
+    return merge_on_thor
+
+
 def eth_table_bytes(lines: int, start: int = 0) -> bytes:
     """`lines` rows of biwi_hotel.txt from row `start` as an upload CSV (frame at 25 fps)."""
     raw = ETH_HOTEL.read_text().splitlines()[start : start + lines]

@@ -6,17 +6,18 @@ import math
 
 from immp_core.checkpoints import Checkpoint, checkpoint_to_bytes
 from service.demo import scene_at, thor_table
-from tests.service.conftest import merge_on_thor, tiny_models_of
 
 DTPP_TINY = {"hidden": 8, "heads": 2, "feedforward": 16, "layers": 1}
 
 
-def test_dtpp_checkpoints_upload_merge_and_plan(service_env, upload_parts) -> None:
+def test_dtpp_checkpoints_upload_merge_and_plan(
+    service_env, upload_parts, make_tiny_models, merge_job_on_thor
+) -> None:
     env = service_env
-    models = tiny_models_of("dtpp", DTPP_TINY)
+    models = make_tiny_models("dtpp", DTPP_TINY)
     # The upload is checked against DTPP's own tensors: DIPP's tensors under its name fail.
     theta0 = models.theta0
-    dipp_state = tiny_models_of("dipp", DTPP_TINY).theta0.state
+    dipp_state = make_tiny_models("dipp", DTPP_TINY).theta0.state
     impostor = Checkpoint("dtpp", theta0.config, theta0.meta, dipp_state)
     before = env.snapshot()
     r = env.http.post(
@@ -28,7 +29,7 @@ def test_dtpp_checkpoints_upload_merge_and_plan(service_env, upload_parts) -> No
     assert "tree." in r.json()["detail"] or "plan_decoder" in r.json()["detail"], r.text
     assert env.snapshot() == before
 
-    job = merge_on_thor(env, models)
+    job = merge_job_on_thor(env, models)
     model = env.http.get(f"/models/{job['model_id']}", headers=env.auth()).json()
     merged = env.http.get(f"/checkpoints/{model['checkpoint_id']}", headers=env.auth()).json()
     assert (merged["architecture"], merged["selection"]) == ("dtpp", "merged")

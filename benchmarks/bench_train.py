@@ -21,6 +21,7 @@ Usage: python benchmarks/bench_train.py [--arch NAME] [--threads 2] [--device cu
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -249,7 +250,8 @@ def main() -> None:
         f"{args.domain} train, {device}, {torch.get_num_threads()} threads, batch "
         f"{args.batch_size}, {args.steps} timed steps after {args.warmup}; neighbour axis: "
         f"ours {min(widths)}-{max(widths)} (real {real:.1f} per sample), reference "
-        f"{REFERENCE_AGENTS}; float32 matrix-product peak {peak:.0f} GFLOP/s"
+        f"{REFERENCE_AGENTS}; float32 matrix-product peak {peak:.0f} GFLOP/s; "
+        f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset (spinning waits)')}"
     )
     for arch in args.arch or architectures():
         for stage in initial_checkpoint(arch).build_model().stages:

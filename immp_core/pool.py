@@ -5,7 +5,13 @@ Layout of a pool directory:
 - `<domain>-<selection>[-e<epoch>].safetensors`: one file per member (interval
   checkpoints carry their epoch, best-of selections do not),
 - `manifest.json`: one entry per file (path, architecture, domain, selection, epoch,
-  metrics, sha256 of the file, theta0_sha256).
+  metrics, sha256 of the file, state_sha256 of its tensors, theta0_sha256, aliases).
+
+Identical tensors are stored and counted once: when several roles of one training run
+hold the same state (the best-ADE epoch is often also the best-FDE one and an interval
+checkpoint), one file is written and the other roles are listed as its `aliases`
+(domain, selection, epoch, metrics); `load_pool` matches a selection through them and
+returns each distinct state once.
 
 A pool may hold several domains, all sharing the one theta_0; anything trained from a
 different theta_0 is refused, because its task vector would be meaningless.
@@ -94,23 +100,31 @@ def write_theta0(pool_dir: str | Path, theta0: Checkpoint) -> Path:
             )
     else:
         save_checkpoint(path, theta0)
-    _record(pool_dir, theta0, [(path, hashlib.sha256(data).hexdigest())])
+    digest = hashlib.sha256(data).hexdigest()
+    _record(pool_dir, theta0, [_Written(path, digest, theta0.meta.theta0_sha256, theta0, [])])
     return path
 
 
 def add_members(pool_dir: str | Path, members: Iterable[Checkpoint]) -> list[Path]:
-    """Write members into a pool that has its theta_0; replaces files of the same name."""
+    """Write members into a pool that has its theta_0; one file per distinct state.
+
+    A member whose tensors equal an earlier one's becomes an alias of it. Roles given
+    again replace their old entries (a domain pre-merged anew).
+    """
     pool_dir = Path(pool_dir)
     theta0 = _load_theta0(pool_dir)
     members = list(members)
     for ckpt in members:
         _check_compatible(theta0, ckpt)
-    written = []
+    distinct: dict[str, tuple[Checkpoint, list[Checkpoint]]] = {}
     for ckpt in members:
+        distinct.setdefault(state_sha256(ckpt.state), (ckpt, []))[1].append(ckpt)
+    written = []
+    for state_hash, (ckpt, same) in distinct.items():
         path = pool_dir / member_filename(ckpt)
-        written.append((path, save_checkpoint(path, ckpt)))
-    _record(pool_dir, theta0, written, members)
-    return [path for path, _ in written]
+        written.append(_Written(path, save_checkpoint(path, ckpt), state_hash, ckpt, same[1:]))
+    _record(pool_dir, theta0, written)
+    return [entry.path for entry in written]
 
 
 def write_pool(
@@ -132,13 +146,14 @@ def load_pool(
     pool_dir = Path(pool_dir)
     manifest = read_manifest(pool_dir)
     theta0 = _load_theta0(pool_dir)
-    members = []
+    members: dict[str, Checkpoint] = {}
     for entry in manifest["entries"]:
         if entry["selection"] == "init":
             continue
-        if domains is not None and entry["domain"] not in domains:
+        roles = [entry, *entry.get("aliases", [])]
+        if domains is not None and not any(role["domain"] in domains for role in roles):
             continue
-        if selections is not None and entry["selection"] not in selections:
+        if selections is not None and not any(role["selection"] in selections for role in roles):
             continue
         path = pool_dir / entry["path"]
         data = path.read_bytes() if path.is_file() else b""
@@ -146,8 +161,9 @@ def load_pool(
             raise CheckpointError(f"{path}: missing or changed since the manifest was written")
         ckpt = load_checkpoint(data)
         _check_compatible(theta0, ckpt)
-        members.append(ckpt)
-    return Pool(theta0, members)
+        # Pools written before aliases existed may hold one state in several files.
+        members.setdefault(state_sha256(ckpt.state), ckpt)
+    return Pool(theta0, list(members.values()))
 
 
 def _load_theta0(pool_dir: Path) -> Checkpoint:
@@ -169,27 +185,60 @@ def _check_compatible(theta0: Checkpoint, ckpt: Checkpoint) -> None:
         )
 
 
-def _record(
-    pool_dir: Path,
-    theta0: Checkpoint,
-    files: list[tuple[Path, str]],
-    checkpoints: list[Checkpoint] | None = None,
-) -> None:
-    """Add or replace manifest entries for `files` (theta_0 itself when no checkpoints given)."""
+@dataclass(frozen=True)
+class _Written:
+    """One file just written: its checkpoint and the other roles that share its tensors."""
+
+    path: Path
+    sha256: str
+    state_sha256: str
+    checkpoint: Checkpoint
+    aliases: list[Checkpoint]
+
+
+def _role(ckpt: Checkpoint) -> dict[str, Any]:
+    meta = ckpt.meta
+    return {
+        "domain": meta.domain,
+        "selection": meta.selection,
+        "epoch": meta.epoch,
+        "metrics": meta.metrics,
+    }
+
+
+def _role_key(role: dict[str, Any]) -> tuple[str, str, int | None]:
+    """What a role is one of: a domain's best-of selection, or its checkpoint of one epoch."""
+    epoch = role["epoch"] if role["selection"] == "epoch" else None
+    return (role["domain"], role["selection"], epoch)
+
+
+def _record(pool_dir: Path, theta0: Checkpoint, written: list[_Written]) -> None:
+    """Add or replace the manifest entries of `written`; older entries of its roles go."""
     manifest = read_manifest(pool_dir)
     manifest["architecture"] = theta0.architecture
     manifest["theta0_sha256"] = theta0.meta.theta0_sha256
-    entries = {entry["path"]: entry for entry in manifest["entries"]}
-    for (path, sha256), ckpt in zip(files, checkpoints or [theta0], strict=True):
-        entries[path.name] = {
-            "path": path.name,
+    new_roles = {
+        _role_key(_role(ckpt)) for entry in written for ckpt in [entry.checkpoint, *entry.aliases]
+    }
+    new_paths = {entry.path.name for entry in written}
+    entries = {}
+    for entry in manifest["entries"]:
+        if entry["path"] in new_paths:
+            continue  # rewritten below
+        if any(_role_key(role) in new_roles for role in [entry, *entry.get("aliases", [])]):
+            (pool_dir / entry["path"]).unlink(missing_ok=True)
+            continue
+        entries[entry["path"]] = entry
+    for item in written:
+        ckpt = item.checkpoint
+        entries[item.path.name] = {
+            "path": item.path.name,
             "architecture": ckpt.architecture,
-            "domain": ckpt.meta.domain,
-            "selection": ckpt.meta.selection,
-            "epoch": ckpt.meta.epoch,
-            "metrics": ckpt.meta.metrics,
-            "sha256": sha256,
+            **_role(ckpt),
+            "sha256": item.sha256,
+            "state_sha256": item.state_sha256,
             "theta0_sha256": ckpt.meta.theta0_sha256,
+            "aliases": [_role(alias) for alias in item.aliases],
         }
     # theta_0 first, then by file name, so the manifest does not depend on write order.
     manifest["entries"] = sorted(

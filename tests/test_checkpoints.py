@@ -306,3 +306,49 @@ def test_pool_detects_a_changed_member_file(theta0: Checkpoint, tmp_path: Path) 
     (tmp_path / "thor-best_ade.safetensors").write_bytes(checkpoint_to_bytes(other))
     with pytest.raises(CheckpointError, match="changed"):
         load_pool(tmp_path)
+
+
+def _same_state_as(ckpt: Checkpoint, selection: str, epoch: int | None) -> Checkpoint:
+    meta = ckpt.meta
+    other = CheckpointMeta(
+        meta.component, meta.domain, selection, epoch, {"ade": 0.5}, meta.theta0_sha256
+    )
+    return Checkpoint(ckpt.architecture, ckpt.config, other, dict(ckpt.state))
+
+
+def test_identical_members_are_stored_and_counted_once(theta0: Checkpoint, tmp_path: Path) -> None:
+    best = trained_like(theta0, "thor", "best_ade", 2)
+    twins = [_same_state_as(best, "best_fde", 2), _same_state_as(best, "epoch", 2)]
+    other = trained_like(theta0, "thor", "epoch", 4)
+    written = write_pool(tmp_path, theta0, [best, *twins, other])
+    assert [p.name for p in written] == [
+        "theta0.safetensors",
+        "thor-best_ade.safetensors",
+        "thor-epoch-e4.safetensors",
+    ]
+    entry = {e["path"]: e for e in read_manifest(tmp_path)["entries"]}["thor-best_ade.safetensors"]
+    assert [(a["selection"], a["epoch"]) for a in entry["aliases"]] == [
+        ("best_fde", 2),
+        ("epoch", 2),
+    ]
+    assert len(load_pool(tmp_path).members) == 2
+    (via_alias,) = load_pool(tmp_path, selections=["best_fde"]).members
+    assert state_sha256(via_alias.state) == state_sha256(best.state)
+    assert len(load_pool(tmp_path, selections=["epoch"]).members) == 2
+    # Pre-merging the domain again replaces its roles: the new best_fde has its own file.
+    renewed = trained_like(theta0, "thor", "best_fde", 9)
+    add_members(tmp_path, [renewed])
+    entries = {e["path"]: e for e in read_manifest(tmp_path)["entries"]}
+    assert "thor-best_ade.safetensors" not in entries and "thor-best_fde.safetensors" in entries
+    assert not (tmp_path / "thor-best_ade.safetensors").exists()
+
+
+def test_a_pool_holding_one_state_in_two_files_loads_it_once(
+    theta0: Checkpoint, tmp_path: Path
+) -> None:
+    # As pools written before aliases: each add_members call stores its own file.
+    best = trained_like(theta0, "thor", "best_ade", 2)
+    write_pool(tmp_path, theta0, [best])
+    add_members(tmp_path, [_same_state_as(best, "best_mr", None)])
+    assert len(list(tmp_path.glob("thor-*.safetensors"))) == 2
+    assert len(load_pool(tmp_path).members) == 1

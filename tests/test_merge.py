@@ -143,6 +143,17 @@ def test_average_equals_the_mean_of_members(theta0, pool, splits: Splits):
         torch.testing.assert_close(tensor, expected, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("method", ["average", "ties", "task_arithmetic"])
+def test_a_member_given_twice_merges_as_one(method: str, theta0, pool, splits: Splits):
+    once = run_merge(method, theta0, pool, *splits, {"batch_size": 32})
+    twice = run_merge(method, theta0, [pool[0], *pool], *splits, {"batch_size": 32})
+    for name, tensor in once.state.items():
+        torch.testing.assert_close(twice.state[name], tensor, rtol=0, atol=0)
+    assert twice.lineage["distinct_members"] == len(pool)
+    given = twice.lineage["members"]
+    assert len(given) == len(pool) + 1 and given[0]["merged_as"] == given[1]["merged_as"]
+
+
 def test_ties_keeping_everything_without_conflict_is_task_arithmetic(theta0, splits: Splits):
     # Members whose task vectors share one sign pattern, with different magnitudes.
     generator = torch.Generator().manual_seed(7)
@@ -411,3 +422,4 @@ def test_cli_writes_a_merged_model_with_lineage(theta0, pool, tmp_path: Path):
     assert lineage is not None and lineage["method"] == "immp"
     assert set(lineage["weights"]) == set(member_labels(pool))
     assert {"ade", "fde", "cr", "mr"} <= set(merged.meta.metrics)
+

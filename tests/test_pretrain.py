@@ -10,7 +10,7 @@ from typing import Any
 import pytest
 import torch
 
-from immp_core.checkpoints import load_checkpoint
+from immp_core.checkpoints import load_checkpoint, state_sha256
 from immp_core.cli import main
 from immp_core.data.domains import load_split
 from immp_core.errors import IncompatibleCheckpointsError, InvalidParameterError, UnknownNameError
@@ -57,41 +57,55 @@ def pools(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     return {name: root / name for name in ("thor", "zara1", "thor_again")}
 
 
-def test_pool_holds_exactly_the_expected_selections(pools: dict[str, Path]) -> None:
+def roles(pool_dir: Path) -> dict[tuple[str, int | None], dict[str, Any]]:
+    """(selection, epoch) of every member role in the manifest, aliases included -> entry."""
+    found = {}
+    for entry in read_manifest(pool_dir)["entries"]:
+        for role in [entry, *entry["aliases"]]:
+            if role["selection"] != "init":
+                found[(role["selection"], role["epoch"])] = {**entry, "role": role}
+    return found
+
+
+def test_pool_holds_every_selection_once_per_distinct_state(pools: dict[str, Path]) -> None:
     manifest = read_manifest(pools["thor"])
+    by_role = roles(pools["thor"])
+    assert sorted(s for s, _ in by_role) == sorted(s.split("-")[0] for s in EXPECTED)
+    assert sorted(e for s, e in by_role if s == "epoch") == [2, 4]
     paths = [entry["path"] for entry in manifest["entries"]]
-    assert paths == ["theta0.safetensors", *sorted(f"thor-{s}.safetensors" for s in EXPECTED)]
     assert sorted(p.name for p in pools["thor"].glob("*.safetensors")) == sorted(paths)
+    states = [entry["state_sha256"] for entry in manifest["entries"]]
+    assert len(set(states)) == len(states)  # no state is stored twice
     theta0 = load_checkpoint(pools["thor"] / "theta0.safetensors")
     for entry in manifest["entries"]:
         ckpt = load_checkpoint(pools["thor"] / entry["path"])
         assert ckpt.meta.theta0_sha256 == theta0.meta.theta0_sha256 == entry["theta0_sha256"]
+        assert entry["state_sha256"] == state_sha256(ckpt.state)
         assert (
             entry["sha256"]
             == hashlib.sha256((pools["thor"] / entry["path"]).read_bytes()).hexdigest()
         )
         assert ckpt.meta.selection == entry["selection"] and ckpt.meta.epoch == entry["epoch"]
-    epochs = sorted(e["epoch"] for e in manifest["entries"] if e["selection"] == "epoch")
-    assert epochs == [2, 4]
+    assert len(load_pool(pools["thor"]).members) == len(paths) - 1
 
 
 def test_best_selections_hold_the_best_recorded_values(pools: dict[str, Path]) -> None:
-    pool = load_pool(pools["thor"])
-    by_selection = {m.meta.selection: m for m in pool.members if m.meta.selection != "epoch"}
-    intervals = [m for m in pool.members if m.meta.selection == "epoch"]
+    by_role = roles(pools["thor"])
+    intervals = [entry["role"] for (s, _), entry in by_role.items() if s == "epoch"]
     for selection, metric in (
         ("best_ade", "ade"),
         ("best_fde", "fde"),
         ("best_cr", "cr"),
         ("best_mr", "mr"),
     ):
-        best = by_selection[selection]
-        assert best.meta.epoch in range(1, 5)
-        assert all(best.meta.metrics[metric] <= m.meta.metrics[metric] for m in intervals)
-        # A kept epoch that is also an interval epoch stores the same state.
-        for m in intervals:
-            if m.meta.epoch == best.meta.epoch:
-                assert all(torch.equal(m.state[k], best.state[k]) for k in m.state)
+        (best,) = [entry for (s, _), entry in by_role.items() if s == selection]
+        assert best["role"]["epoch"] in range(1, 5)
+        assert all(best["role"]["metrics"][metric] <= m["metrics"][metric] for m in intervals)
+        # A kept epoch that is also an interval epoch is the same file.
+        if ("epoch", best["role"]["epoch"]) in by_role:
+            assert by_role[("epoch", best["role"]["epoch"])]["path"] == best["path"]
+        (member,) = load_pool(pools["thor"], selections=[selection]).members
+        assert state_sha256(member.state) == best["state_sha256"]
 
 
 def test_recorded_metrics_belong_to_the_stored_weights(pools: dict[str, Path]) -> None:
@@ -110,7 +124,8 @@ def test_forecaster_trains_first_then_stays_frozen(pools: dict[str, Path]) -> No
     assert not all(torch.equal(first.state[k], pool.theta0.state[k]) for k in forecaster)
     for member in rest:
         assert all(torch.equal(member.state[k], first.state[k]) for k in forecaster)
-    epochs = {m.meta.epoch: m for m in pool.members if m.meta.selection == "epoch"}
+    by_role = roles(pools["thor"])
+    epochs = {e: load_checkpoint(pools["thor"] / by_role[("epoch", e)]["path"]) for e in (2, 4)}
     assert not all(torch.equal(epochs[2].state[k], epochs[4].state[k]) for k in planner)
 
 
@@ -187,6 +202,12 @@ def test_cli_run_writes_a_pool(tmp_path: Path, capsys: pytest.CaptureFixture[str
         "--no-progress",
     ]
     assert main(argv) == 0
-    assert "thor: 6 files" in capsys.readouterr().out
-    selections = sorted(e["selection"] for e in read_manifest(tmp_path)["entries"])
-    assert selections == ["best_ade", "best_cr", "best_fde", "best_mr", "epoch", "init"]
+    # One epoch: all five roles hold the one trained state, stored once beside theta_0.
+    assert "thor: 2 files" in capsys.readouterr().out
+    assert sorted(s for s, _ in roles(tmp_path)) == [
+        "best_ade",
+        "best_cr",
+        "best_fde",
+        "best_mr",
+        "epoch",
+    ]

@@ -40,6 +40,9 @@ def run_merge(
 ) -> MergeResult:
     """Merge `members` (all trained from `theta0`) for the target given by its splits.
 
+    Members with identical tensors merge as one (the first of them): a pool that holds
+    one state twice would otherwise weigh it twice in averaging and in TIES's sign vote.
+    The lineage lists every given member with the label it merged as.
     `progress(fraction, loss)` is called after every step; `should_stop()` is polled
     before every step and, when true, ends the merge with OperationCancelledError.
     """
@@ -47,10 +50,16 @@ def run_merge(
     resolved = plugin.resolve(params)
     theta0_sha = check_compatible(theta0, members)
     device = torch.device(device)
+    labels = member_labels(members)
+    hashes = [state_sha256(ckpt.state) for ckpt in members]
+    first_of: dict[str, int] = {}
+    for index, state_hash in enumerate(hashes):
+        first_of.setdefault(state_hash, index)
+    distinct = sorted(first_of.values())
     context = MergeContext(
         theta0=theta0,
-        members=list(members),
-        labels=member_labels(members),
+        members=[members[i] for i in distinct],
+        labels=[labels[i] for i in distinct],
         model=theta0.build_model().to(device),
         train=target_train,
         val=target_val,
@@ -78,10 +87,12 @@ def run_merge(
                 "component": ckpt.meta.component,
                 "selection": ckpt.meta.selection,
                 "epoch": ckpt.meta.epoch,
-                "state_sha256": state_sha256(ckpt.state),
+                "state_sha256": state_hash,
+                "merged_as": labels[first_of[state_hash]],
             }
-            for label, ckpt in zip(context.labels, members, strict=True)
+            for label, ckpt, state_hash in zip(labels, members, hashes, strict=True)
         ],
+        "distinct_members": len(distinct),
         "weights": output.weights,
         "selected": output.selected,
     }

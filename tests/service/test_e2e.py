@@ -52,7 +52,9 @@ def test_pool_upload_merge_plan_and_listing(service_env, trained_pool) -> None:
     zoo = ZooClient(env.url, env.user_token, progress=False)
     pushed = zoo.push_pool(trained_pool)
     pool_ids = {row["id"] for row in pushed}
-    assert len(pool_ids) == 1 + 5 * len(SOURCES)  # theta_0; 4 best-of + 1 interval per domain
+    # theta_0 and one file per domain: after one epoch its 4 best-of and 1 interval roles
+    # hold the same tensors, stored once (the other roles are aliases in the manifest).
+    assert len(pool_ids) == 1 + len(SOURCES)
     assert {row["id"] for row in zoo.push_pool(trained_pool)} == pool_ids  # known: no copies
 
     table = thor_table()
@@ -69,7 +71,7 @@ def test_pool_upload_merge_plan_and_listing(service_env, trained_pool) -> None:
     )
     job = zoo.watch_job(accepted["id"], poll_s=0.2)
     assert job["status"] == "succeeded", (job["error"], job["log_tail"])
-    assert len(job["request"]["checkpoint_ids"]) == 4
+    assert len(job["request"]["checkpoint_ids"]) == len(SOURCES)
     assert zoo.jobs(sort="-created_at")[0]["id"] == job["id"]
 
     model = zoo.model(job["model_id"])

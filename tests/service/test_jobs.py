@@ -57,7 +57,8 @@ def pool(module_service_env, tiny_models, upload_parts) -> dict[str, str]:
     for name, ckpt in (
         ("init", tiny_models.theta0),
         ("eth", tiny_models.member("eth", "best_ade")),
-        ("hotel", tiny_models.member("hotel", "best_fde")),
+        # Its own epoch: hotel and zara1 share a name length, so epoch 5 would make twins.
+        ("hotel", tiny_models.member("hotel", "best_fde", 3)),
         ("zara1", tiny_models.member("zara1", "epoch", 5)),
     ):
         r = env.http.post("/checkpoints", headers=env.auth(), **upload_parts(ckpt))

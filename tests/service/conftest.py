@@ -319,7 +319,9 @@ class TinyModels:
         """theta_0 plus a seeded small step, as if trained on `domain`."""
         key = (domain, selection, epoch, seed)
         if key not in self._members:
-            generator = torch.Generator().manual_seed(seed + 7919 * len(domain) + (epoch or 0))
+            # The domain's characters, not only its length: hotel and zara1 must differ.
+            domain_code = sum(map(ord, domain))
+            generator = torch.Generator().manual_seed(seed + 7919 * domain_code + (epoch or 0))
             state = {
                 name: tensor + 0.01 * torch.randn(tensor.shape, generator=generator)
                 if tensor.is_floating_point()

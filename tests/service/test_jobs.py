@@ -57,8 +57,7 @@ def pool(module_service_env, tiny_models, upload_parts) -> dict[str, str]:
     for name, ckpt in (
         ("init", tiny_models.theta0),
         ("eth", tiny_models.member("eth", "best_ade")),
-        # Its own epoch: hotel and zara1 share a name length, so epoch 5 would make twins.
-        ("hotel", tiny_models.member("hotel", "best_fde", 3)),
+        ("hotel", tiny_models.member("hotel", "best_fde")),
         ("zara1", tiny_models.member("zara1", "epoch", 5)),
     ):
         r = env.http.post("/checkpoints", headers=env.auth(), **upload_parts(ckpt))

@@ -13,6 +13,7 @@ from immp_core.errors import IncompatibleCheckpointsError
 from immp_core.experiment.budget import POOL_SEED, Budget
 from immp_core.experiment.runner import build_pool
 from immp_core.experiment.training_baselines import generalization_samples
+from immp_core.models.registry import architectures
 from immp_core.pool import THETA0_FILE, write_theta0
 from immp_core.pretrain import initial_checkpoint, source_train_samples
 
@@ -44,3 +45,13 @@ def test_pool_interval_is_the_budgets_unless_the_backbone_keeps_more_often() -> 
     assert Budget(interval=2).pool_interval("dtpp") == 1
     assert Budget(interval=2).pool_interval("dipp") == 2
     assert Budget(interval=1).pool_interval("gametheoretic") == 1
+
+
+# The paper's merge learning rates (suppl.), per backbone.
+PAPER_MERGE_LR = {"gametheoretic": 1e-3, "dipp": 1e-3, "dtpp": 1e-2}
+
+
+@pytest.mark.parametrize("architecture", architectures())
+def test_immp_merges_at_each_backbones_paper_rate(architecture: str) -> None:
+    assert Budget().merge_params("immp", architecture)["lr"] == PAPER_MERGE_LR[architecture]
+    assert Budget(merge_lr=5e-2).merge_params("immp", architecture)["lr"] == 5e-2

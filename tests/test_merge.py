@@ -423,3 +423,9 @@ def test_cli_writes_a_merged_model_with_lineage(theta0, pool, tmp_path: Path):
     assert set(lineage["weights"]) == set(member_labels(pool))
     assert {"ade", "fde", "cr", "mr"} <= set(merged.meta.metrics)
 
+
+def test_immp_learns_at_the_backbones_rate_unless_told(theta0, pool, splits: Splits):
+    default = run_merge("immp", theta0, pool, *splits, {"epochs": 1, "batch_size": 32})
+    assert default.history[0]["lr"] == theta0.build_model().merge_lr
+    told = run_merge("immp", theta0, pool, *splits, {"epochs": 1, "lr": 0.02, "batch_size": 32})
+    assert told.history[0]["lr"] == 0.02

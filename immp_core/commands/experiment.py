@@ -49,7 +49,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         parser.add_argument(
             f"--{name.replace('_', '-')}", type=int, default=getattr(defaults, name)
         )
-    parser.add_argument("--merge-lr", type=float, default=defaults.merge_lr)
+    parser.add_argument(
+        "--merge-lr", type=float, default=None, help="IMMP weight rate (default: the backbone's)"
+    )
     parser.add_argument("--finetune-lr", type=float, default=defaults.finetune_lr)
     parser.add_argument(
         "--imitation-loss",

@@ -22,11 +22,13 @@ class Budget:
     max_source_samples: int = 3000  # seeded subset of each source's train split
     target_epochs: int = 30  # target-only training (best epoch on target val kept)
     merge_epochs: int = 40  # learned-merge weight epochs (early stopping on target val)
-    # Our targets give 10-30 steps per epoch; at the paper's 1e-3 the weights moved only
-    # 0.01-0.03 in 5 epochs on THÖR (measured), so the merge weights learn at 1e-2 (the
-    # rate the paper uses for DTPP). It can overshoot: module-level weights on
-    # thor/gametheoretic got worse on val from the first epoch (README, ablations).
-    merge_lr: float = 1e-2
+    # None: each backbone's paper rate (`Planner.merge_lr`: 1e-3 GameTheoretic and DIPP,
+    # 1e-2 DTPP), not one rate for all and not a grid. One 1e-2 for every backbone made
+    # the thor/gametheoretic module merge overshoot from its first epoch, so early
+    # stopping kept the uniform weights (= Averaging, README ablations); at 1e-3 it moved
+    # and was the best granularity on target val. A val grid would triple the merge cost
+    # per seed and add a choice the paper does not make.
+    merge_lr: float | None = None
     finetune_epochs: int = 15  # IMMP + fine-tune and domain adaptation
     finetune_lr: float = 1e-3
     patience: int = 6
@@ -44,12 +46,18 @@ class Budget:
             params.update(
                 granularity="module",
                 epochs=self.merge_epochs,
-                lr=self.merge_lr,
+                lr=self.merge_lr_for(architecture),
                 patience=self.patience,
                 finetune_epochs=self.finetune_epochs,
                 finetune_lr=self.finetune_lr,
             )
         return params
+
+    def merge_lr_for(self, architecture: str) -> float:
+        """IMMP's weight learning rate: the budget's where it sets one, else the backbone's."""
+        if self.merge_lr is not None:
+            return self.merge_lr
+        return architecture_class(architecture).merge_lr
 
     def pool_interval(self, architecture: str) -> int:
         """The budget's interval, or the backbone's own where it keeps more often.

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -119,6 +119,8 @@ def run_experiment(
 ) -> ExperimentResult:
     """Every method of `METHODS` (+ IMMP at extra granularities) for each seed."""
     target_device = resolve_device(device)
+    # The rate IMMP will use, so the reports say it even when the backbone chose it.
+    budget = replace(budget, merge_lr=budget.merge_lr_for(architecture))
     pool_seconds = build_pool(architecture, target, pool_dir, budget, target_device, config)
     splits = load_domain(target)
     sources = sources_for(target)

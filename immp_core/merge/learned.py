@@ -39,7 +39,14 @@ class LearnedMerge(MergeMethod):
             choices=GRANULARITIES,
         ),
         MethodParameter("epochs", "int", 20, "merge-weight training epochs", minimum=0),
-        MethodParameter("lr", "float", 1e-3, "Adam learning rate of the weights", minimum=0.0),
+        MethodParameter(
+            "lr",
+            "float",
+            None,
+            "Adam learning rate of the weights (default: the backbone's paper rate, merge_lr)",
+            minimum=0.0,
+            optional=True,
+        ),
         MethodParameter(
             "patience",
             "int",
@@ -66,7 +73,8 @@ class LearnedMerge(MergeMethod):
             device=context.device,
             requires_grad=True,
         )
-        optimizer = torch.optim.Adam([weights], lr=params["lr"])
+        lr = params["lr"] if params["lr"] is not None else context.model.merge_lr
+        optimizer = torch.optim.Adam([weights], lr=lr)
         scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
             optimizer, factor=PLATEAU_FACTOR, patience=PLATEAU_PATIENCE
         )
@@ -81,7 +89,7 @@ class LearnedMerge(MergeMethod):
                 "epoch": 0,
                 "train_loss": None,
                 "val_ade": best_ade,
-                "lr": params["lr"],
+                "lr": lr,
             }
         ]
         for epoch in range(1, params["epochs"] + 1):

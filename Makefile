@@ -1,6 +1,9 @@
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+# OpenMP threads sleep while they wait: spinning ones lose their core on a shared machine
+# (README, "Benchmarks"); the immp command and tests/conftest.py set the same.
+export OMP_WAIT_POLICY ?= PASSIVE
 
 .PHONY: setup run test lint bench clean
 

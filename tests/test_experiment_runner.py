@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+from immp_core.commands import pretrain as pretrain_command
 from immp_core.data.domains import load_split
 from immp_core.errors import IncompatibleCheckpointsError
 from immp_core.experiment.budget import POOL_SEED, Budget
@@ -55,3 +57,17 @@ PAPER_MERGE_LR = {"gametheoretic": 1e-3, "dipp": 1e-3, "dtpp": 1e-2}
 def test_immp_merges_at_each_backbones_paper_rate(architecture: str) -> None:
     assert Budget().merge_params("immp", architecture)["lr"] == PAPER_MERGE_LR[architecture]
     assert Budget(merge_lr=5e-2).merge_params("immp", architecture)["lr"] == 5e-2
+
+
+def test_pool_budget_is_four_times_the_first_tables_and_pretrain_defaults_follow_it() -> None:
+    budget = Budget()
+    assert budget.pretrain_epochs * budget.max_source_samples >= 4 * 6 * 3000
+    parser = argparse.ArgumentParser()
+    pretrain_command.register(parser.add_subparsers())
+    args = parser.parse_args(["pretrain", "--arch", "dipp", "--domain", "thor", "--out", "p"])
+    assert (args.epochs, args.max_train_samples, args.batch_size, args.seed) == (
+        budget.pretrain_epochs,
+        budget.max_source_samples,
+        budget.batch_size,
+        POOL_SEED,
+    )

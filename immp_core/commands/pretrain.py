@@ -1,4 +1,8 @@
-"""`immp pretrain`: train source domains from the shared theta_0 into a checkpoint pool."""
+"""`immp pretrain`: train source domains from the shared theta_0 into a checkpoint pool.
+
+Its defaults are the experiment budget's, so `immp pretrain --all-sources-for T` builds
+the very pool `immp experiment --target T` would (and reuses).
+"""
 
 from __future__ import annotations
 
@@ -6,6 +10,7 @@ import argparse
 from pathlib import Path
 
 from immp_core.errors import InvalidParameterError
+from immp_core.experiment.budget import POOL_SEED, Budget
 from immp_core.models.registry import architecture_class
 from immp_core.pretrain import pretrain_domain, pretrain_sources
 
@@ -24,7 +29,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--all-sources-for", metavar="TARGET", help="every source domain of TARGET (e.g. thor)"
     )
     parser.add_argument("--out", required=True, type=Path, help="pool directory")
-    parser.add_argument("--epochs", type=int, default=15, help="epochs of every stage")
+    budget = Budget()
+    parser.add_argument(
+        "--epochs",
+        type=int,
+        default=budget.pretrain_epochs,
+        help=f"epochs of every stage (default: the budget's {budget.pretrain_epochs})",
+    )
     parser.add_argument(
         "--stage-epochs",
         action="append",
@@ -36,16 +47,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--interval",
         type=int,
         default=None,
-        help="keep every C-th epoch (default: the backbone's, as in the paper: 5, DTPP 1)",
+        help="keep every C-th epoch (default: the budget's for the backbone: "
+        f"{budget.interval}, or the backbone's own where smaller: DTPP 1)",
     )
-    parser.add_argument("--seed", type=int, default=0, help="seed of theta_0 and of training")
-    parser.add_argument("--batch-size", type=int, default=128)
+    parser.add_argument(
+        "--seed", type=int, default=POOL_SEED, help="seed of theta_0 and of training"
+    )
+    parser.add_argument("--batch-size", type=int, default=budget.batch_size)
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument(
         "--max-train-samples",
         type=int,
-        default=None,
-        help="train on a seeded random subset of this size (quick runs)",
+        default=budget.max_source_samples,
+        help="train on a seeded random subset of this size (default: the budget's "
+        f"{budget.max_source_samples}; a number above a split's size takes all of it)",
     )
     parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if any)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -54,10 +69,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     # An unknown name fails here, before any data is built.
-    backbone = architecture_class(args.arch)
+    architecture_class(args.arch)
     options = {
         "epochs": args.epochs,
-        "interval": backbone.checkpoint_interval if args.interval is None else args.interval,
+        "interval": Budget().pool_interval(args.arch) if args.interval is None else args.interval,
         "seed": args.seed,
         "batch_size": args.batch_size,
         "lr": args.lr,

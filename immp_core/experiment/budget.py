@@ -17,9 +17,11 @@ GRANULARITIES = ("model", "module", "parameter")
 class Budget:
     """Epochs, sample caps and batch size of every training in an experiment."""
 
-    pretrain_epochs: int = 6  # per stage, per source (the pool is built once per target)
-    interval: int = 2  # every interval-th epoch joins the pool (see `pool_interval`)
-    max_source_samples: int = 3000  # seeded subset of each source's train split
+    # 12 epochs x 6000 samples per source: 4x the 6 x 3000 behind the first tables, whose
+    # source planners gained only 1-6 % over constant velocity on their own val data.
+    pretrain_epochs: int = 12  # per stage, per source (the pool is built once per target)
+    interval: int = 3  # every interval-th epoch joins the pool (see `pool_interval`)
+    max_source_samples: int = 6000  # seeded subset of each source's train split
     target_epochs: int = 30  # target-only training (best epoch on target val kept)
     merge_epochs: int = 40  # learned-merge weight epochs (early stopping on target val)
     # None: each backbone's paper rate (`Planner.merge_lr`: 1e-3 GameTheoretic and DIPP,

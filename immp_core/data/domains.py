@@ -40,8 +40,8 @@ EPISODE_FRACTIONS = (0.8, 0.1, 0.1)
 HELD_OUT_FRACTIONS = (0.0, 0.5, 0.5)  # a source's val files -> (unused, val, test)
 SCENES = ("eth", "hotel", "univ", "zara1", "zara2")
 # Bump when the sample builder changes, so every cache entry is rebuilt
-# (2: inputs from the observed grid estimate, no raw sample after the last instant).
-SAMPLES_VERSION = "2"
+# (3: inputs from the observed grid estimate, no raw sample after the last instant).
+SAMPLES_VERSION = "3"
 
 
 # The repository's `data/` folder; an installed wheel has none, so it needs the variable.

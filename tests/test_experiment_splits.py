@@ -18,7 +18,7 @@ from immp_core.merge import run_merge
 from immp_core.pool import load_pool
 from immp_core.pretrain import pretrain_domain
 
-SOURCE = "zara1"
+SOURCE = "eth"  # the smallest val split: DG selects on it
 TINY = Budget(
     pretrain_epochs=1,
     max_source_samples=32,

@@ -31,7 +31,10 @@ def _finite(metrics: dict[str, float]) -> dict[str, float]:
 
 
 def _model(theta0: Checkpoint, state: Mapping[str, torch.Tensor]) -> Planner:
-    model = theta0.build_model()
+    return _loaded(theta0.build_model(), state)
+
+
+def _loaded(model: Planner, state: Mapping[str, torch.Tensor]) -> Planner:
     model.load_state_dict(state)
     return model
 
@@ -51,13 +54,18 @@ def evaluate_job(
 ) -> dict[str, Any]:
     """`{"best_member", "target_val", "target_test"}` of a finished merge (JSON-ready)."""
     labels = [member["label"] for member in result.lineage["members"]]
-    member_val = [_finite(evaluate(member.build_model(), splits["val"])) for member in members]
+    # One model, each member's state loaded in turn: building 50 planners cost more than
+    # loading 50 states (every build runs the random initialisation first).
+    member_model = theta0.build_model()
+    member_val = [
+        _finite(evaluate(_loaded(member_model, member.state), splits["val"])) for member in members
+    ]
     best = min(range(len(members)), key=lambda i: member_val[i].get("ade", math.inf))
     candidates: dict[str, Planner | PlanFunction] = {"merged": _model(theta0, result.state)}
     if result.state_before_finetune is not None:
         candidates["merged_before_finetune"] = _model(theta0, result.state_before_finetune)
     candidates["constant_velocity"] = constant_velocity_plan
-    best_model = members[best].build_model()
+    best_model = _loaded(member_model, members[best].state)
     evaluation: dict[str, Any] = {
         "best_member": {
             "checkpoint_id": member_ids[best],

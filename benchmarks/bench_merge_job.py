@@ -10,10 +10,13 @@ real ones costs more CPU than this machine has); the work per epoch does not dep
 what the members learned. Printed: upload time, the job's wall time from submit to
 `succeeded` (target <= 60 s) with the phases its log reports, and the same merge and
 evaluation run in this process through the core on the same files (the baseline), as a
-ratio. `--profile` adds a cProfile of the in-process run.
+ratio. `--profile` adds a cProfile of the in-process run. On a machine shared far beyond
+its cores, run the server at one intra-op thread (`OMP_NUM_THREADS=1 ... --threads 1`):
+at torch's default two threads, under a load average of ~20 on 2 cores, the same job ran
+8-15x slower per step than at one (measured; README, Benchmarks).
 
     .venv/bin/python benchmarks/bench_merge_job.py [--members 50] [--threads 2] [--no-early-stop]
-        [--profile]
+        [--epochs N] [--finetune-epochs N] [--profile]
 """
 
 from __future__ import annotations
@@ -83,13 +86,22 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2, help="torch threads in this process")
     parser.add_argument("--profile", action="store_true", help="cProfile the in-process run")
     parser.add_argument("--no-early-stop", action="store_true", help="run every epoch")
+    parser.add_argument("--epochs", type=int, help="merge epochs (default: the API's)")
+    parser.add_argument("--finetune-epochs", type=int, help="fine-tune epochs (default: the API's)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
     files = pool_files(args.members)
     table = thor_table()
     defaults = job_defaults("immp", ARCHITECTURE)
-    every_epoch = {"patience": max(defaults["epochs"], defaults["finetune_epochs"])}
+    overrides = {
+        name: value
+        for name, value in (("epochs", args.epochs), ("finetune_epochs", args.finetune_epochs))
+        if value is not None
+    }
+    epochs = {**defaults, **overrides}
+    if args.no_early_stop:
+        overrides["patience"] = max(1, epochs["epochs"], epochs["finetune_epochs"])
     with tempfile.TemporaryDirectory() as tmp, served(Path(tmp) / "immp") as zoo:
         paths = [Path(tmp) / f"{i:02d}.safetensors" for i in range(len(files))]
         for path, data in zip(paths, files, strict=True):
@@ -106,7 +118,7 @@ def main() -> None:
             "architecture": ARCHITECTURE,
             "target_dataset_id": dataset["id"],
             "checkpoint_ids": ids[1:],
-            "params": every_epoch if args.no_early_stop else {},
+            "params": overrides,
         }
         start = time.perf_counter()
         job = zoo.watch_job(zoo.submit_job(**body)["id"], poll_s=0.25)
@@ -115,7 +127,7 @@ def main() -> None:
         epochs = [entry["phase"] for entry in job["metrics"]["history"]]
         print(
             f"job: {job_s:.1f} s submit -> succeeded (target <= {TARGET_S:.0f} s); "
-            f"{epochs.count('merge') - 1} merge + {epochs.count('finetune')} fine-tune epochs, "
+            f"{epochs.count('merge') - 1} merge + {epochs.count('finetune') - 1} fine-tune epochs, "
             f"lr {params['lr']}, batch {params['batch_size']}"
         )
         for line in job["log_tail"]:

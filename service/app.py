@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from datetime import timedelta
 
 from fastapi import FastAPI
 
@@ -45,7 +46,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
     metadata_store = metadata_store_for_url(settings.db_url)
     blob_store = blob_store_for_url(settings.blobs_url)
-    executor = LocalExecutor(metadata_store, settings.db_url, settings.blobs_url)
+    executor = LocalExecutor(
+        metadata_store,
+        settings.db_url,
+        settings.blobs_url,
+        lease=timedelta(seconds=settings.job_lease_seconds),
+    )
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:

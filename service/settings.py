@@ -46,6 +46,12 @@ class Settings(BaseSettings):
     max_model_width: int = Field(default=ModelLimits.max_width, gt=0)
     max_model_depth: int = Field(default=ModelLimits.max_depth, gt=0)
     mode: Mode = Mode.DEV
+    # A running job's owner renews its lease every few seconds; a job whose lease ran out
+    # (its server or worker died) is retaken by any replica.
+    job_lease_seconds: float = Field(default=60.0, gt=0)
+    # The blob sweep leaves unreferenced blobs younger than this: another replica's upload
+    # or job result may be between writing its blob and its row.
+    blob_sweep_grace_seconds: float = Field(default=3600.0, ge=0)
     # An admin token accepted from the environment (compose files, first boot); stored hashed.
     bootstrap_admin_token: SecretStr | None = None
 

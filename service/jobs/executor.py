@@ -4,11 +4,13 @@ The database is the queue and the record: a job's request, status, progress, log
 result live in its `merge_jobs` row, and a worker needs nothing but the job id and the
 store URLs. An executor only decides where and when workers run.
 
-A Ray executor would slot in as another subclass: `submit` (or its dispatcher) would call
-a `@ray.remote` function wrapping `service.jobs.worker.run_job(job_id, database_url,
-blob_url)` on a cluster whose nodes reach the same PostgreSQL database and blob store,
-`cancel` would rely on the same status flag (and `ray.cancel` as the hard stop), and
-`start` would run the same `recover_interrupted` sweep. Nothing else changes.
+Job state changes are conditional writes in the store (claim, lease renewal, completion,
+cancel, recovery), so any number of executors on any number of replicas may share one
+database. A Ray executor would slot in as another subclass: its dispatcher would claim
+jobs the same way and call a `@ray.remote` function wrapping
+`service.jobs.worker.run_job` on a cluster whose nodes reach the same PostgreSQL
+database and blob store; `cancel` would rely on the same lost-ownership signal (and
+`ray.cancel` as the hard stop), and `start` would run the same `recover_expired` sweep.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ class JobExecutor(ABC):
 
     @abstractmethod
     def start(self) -> None:
-        """Recover jobs a previous server left running, then begin picking up queued jobs."""
+        """Retake jobs whose owner's lease ran out, then begin picking up queued jobs."""
 
     @abstractmethod
     def submit(self, job_id: str) -> None:

@@ -1,4 +1,4 @@
-"""What a worker tells the database about its job: progress, loss, log, heartbeat, cancel."""
+"""What a worker tells the database about its job: progress, loss, log, lease; when to stop."""
 
 from __future__ import annotations
 
@@ -6,14 +6,14 @@ import math
 import os
 import threading
 import time
-from datetime import UTC, datetime
+from datetime import UTC, datetime, timedelta
 
 from service.stores.metadata import MetadataStore
-from service.stores.records import JobStatus
 
 # Progress and loss reach the database at most this often; a merge step is far shorter.
 WRITE_INTERVAL_S = 0.5
-# Beats continue while no step reports (loading data, evaluating), so a quiet job looks alive.
+# Beats renew the lease while no step reports (loading data, evaluating), so a quiet job
+# stays its owner's; a lease is many beats long.
 HEARTBEAT_INTERVAL_S = 2.0
 PARENT_CHECK_INTERVAL_S = 0.25
 LOG_LINES_KEPT = 200
@@ -24,22 +24,27 @@ def now() -> datetime:
 
 
 class JobReporter:
-    """Throttled progress writes, a bounded log, a heartbeat thread and the cancel flag.
+    """Throttled progress writes, a bounded log, a heartbeat thread renewing the lease.
 
-    The worker exits on its own when the server that spawned it dies (its parent pid
-    changes), so a restarted server never races an orphan over the same job.
+    Every write is conditional on the job still running under this worker's `owner`
+    token; the first one that does not land (the job was cancelled, or retaken after the
+    lease ran out) makes `should_stop` true. The worker also exits on its own when the
+    server that spawned it dies (its parent pid changes).
     """
 
-    def __init__(self, store: MetadataStore, job_id: str, parent_pid: int) -> None:
+    def __init__(
+        self, store: MetadataStore, job_id: str, owner: str, lease: timedelta, parent_pid: int
+    ) -> None:
         self.store = store
         self.job_id = job_id
+        self.owner = owner
+        self.lease = lease
         self.parent_pid = parent_pid
         self.lines = store.get_job(job_id).log.splitlines()
         self.fraction = 0.0
         self.loss: float | None = None
         self._last_write = 0.0
-        self._last_status_check = 0.0
-        self._cancelled = False
+        self._lost = False
         self._stop = threading.Event()
         self._beat = threading.Thread(target=self._heartbeat, name="heartbeat", daemon=True)
 
@@ -57,22 +62,25 @@ class JobReporter:
             self.check_parent()
             if time.monotonic() - last_beat >= HEARTBEAT_INTERVAL_S:
                 last_beat = time.monotonic()
-                self.store.update_job(self.job_id, heartbeat_at=now())
+                self._renew(heartbeat_at=now())
 
     def check_parent(self) -> None:
         """Exit at once if the server that spawned this worker is gone.
 
-        Its successor re-runs or fails the job and sweeps unreferenced blobs at startup,
-        so an orphan must neither write rows nor blobs after that.
+        Its lease then runs out and a replica re-runs or fails the job, so an orphan must
+        neither write rows nor blobs after that.
         """
         if os.getppid() != self.parent_pid:
             os._exit(3)
 
     def log(self, message: str) -> None:
-        stamp = now().strftime("%H:%M:%S")
-        self.lines.append(f"{stamp} {message}")
+        self.lines.append(self.stamped(message))
         del self.lines[:-LOG_LINES_KEPT]
         self.flush()
+
+    @staticmethod
+    def stamped(message: str) -> str:
+        return f"{now().strftime('%H:%M:%S')} {message}"
 
     def progress(self, fraction: float, loss: float | None) -> None:
         self.fraction = max(0.0, min(1.0, fraction))
@@ -83,17 +91,19 @@ class JobReporter:
 
     def flush(self) -> None:
         self._last_write = time.monotonic()
-        self.store.update_job(
-            self.job_id,
+        self._renew(
             progress=self.fraction,
             current_loss=self.loss,
             log="\n".join(self.lines),
             heartbeat_at=now(),
         )
 
+    def _renew(self, **changes: object) -> None:
+        if not self._lost and not self.store.renew_job(
+            self.job_id, self.owner, self.lease, **changes
+        ):
+            self._lost = True
+
     def should_stop(self) -> bool:
-        """True once the job is marked cancelled (read at most every WRITE_INTERVAL_S)."""
-        if not self._cancelled and time.monotonic() - self._last_status_check >= WRITE_INTERVAL_S:
-            self._last_status_check = time.monotonic()
-            self._cancelled = self.store.get_job(self.job_id).status is JobStatus.CANCELLED
-        return self._cancelled
+        """True once the job is no longer this worker's: cancelled, or retaken."""
+        return self._lost

@@ -9,16 +9,14 @@ from immp_core.errors import InvalidParameterError
 from immp_core.experiment.budget import Budget
 from immp_core.merge import merge_method
 from service.checkpoints import matching_init
-from service.errors import ConflictError, InvalidFieldError, InvalidInputError
+from service.errors import InvalidFieldError, InvalidInputError
 from service.jobs.executor import JobExecutor
-from service.jobs.reporter import now
 from service.jobs.schemas import MAX_EPOCHS, MAX_POOL_SIZE, MergeJobIn, PoolFilter
 from service.stores.metadata import MAX_PAGE_SIZE, CheckpointQuery, MetadataStore
-from service.stores.records import CheckpointRecord, JobStatus, MergeJobRecord
+from service.stores.records import CheckpointRecord, MergeJobRecord
 
 # A filter never picks these: theta_0 is not a member, and merged models are results.
 NEVER_FILTERED = ("init", "merged")
-FINISHED = (JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.CANCELLED)
 # Jobs merge at the budget `immp experiment` is tuned and reported at (one source for both).
 TUNED_BUDGET = Budget()
 # Request fields that set a method parameter of the same name (design contract).
@@ -177,12 +175,8 @@ def submit_job(store: MetadataStore, executor: JobExecutor, request: MergeJobIn)
 
 
 def cancel_job(store: MetadataStore, executor: JobExecutor, job_id: str) -> MergeJobRecord:
-    """Mark the job cancelled; a running worker sees it before its next step and stops."""
-    job = store.get_job(job_id)
-    if job.status in FINISHED:
-        raise ConflictError(f"job '{job_id}' already ended ({job.status.value})", code="conflict")
-    job = store.update_job(
-        job_id, status=JobStatus.CANCELLED, error="cancelled on request", finished_at=now()
-    )
+    """Mark the job cancelled unless it already ended (one conditional write, so a job
+    finishing at this moment is either cancelled without a model or refused here)."""
+    job = store.cancel_job(job_id, "cancelled on request")
     executor.cancel(job_id)
     return job

@@ -10,6 +10,7 @@ from __future__ import annotations
 import time
 import traceback
 from dataclasses import dataclass
+from datetime import timedelta
 from typing import Any
 
 from immp_core.checkpoints import Checkpoint, CheckpointMeta, checkpoint_to_bytes, load_checkpoint
@@ -20,16 +21,10 @@ from immp_core.device import resolve_device
 from immp_core.errors import ImmpError, OperationCancelledError
 from immp_core.merge import MergeResult, run_merge
 from service.jobs.evaluation import evaluate_job
-from service.jobs.reporter import JobReporter, now
+from service.jobs.reporter import LOG_LINES_KEPT, JobReporter, now
 from service.stores.blobs import BlobStore, blob_store_for_url, sha256_hex
 from service.stores.metadata import MetadataStore, metadata_store_for_url
-from service.stores.records import (
-    DatasetRecord,
-    JobStatus,
-    ModelRecord,
-    NewCheckpoint,
-    NewModel,
-)
+from service.stores.records import DatasetRecord, JobResult, JobStatus, NewCheckpoint
 
 # Share of the progress bar the merge itself takes; the evaluation follows.
 MERGE_SHARE = 0.9
@@ -45,15 +40,40 @@ class JobInputs:
     splits: dict[str, SampleSet]
 
 
-def main(job_id: str, database_url: str, blob_url: str, parent_pid: int) -> None:
-    """Entry point of a spawned worker process."""
-    run_job(metadata_store_for_url(database_url), blob_store_for_url(blob_url), job_id, parent_pid)
+def main(
+    job_id: str,
+    database_url: str,
+    blob_url: str,
+    parent_pid: int,
+    owner: str,
+    lease_seconds: float,
+) -> None:
+    """Entry point of a spawned worker process: run the job claimed under `owner`."""
+    run_job(
+        metadata_store_for_url(database_url),
+        blob_store_for_url(blob_url),
+        job_id,
+        JobClaim(owner, timedelta(seconds=lease_seconds), parent_pid),
+    )
 
 
-def run_job(store: MetadataStore, blobs: BlobStore, job_id: str, parent_pid: int) -> None:
-    """Run one job to an end state; the row says succeeded, failed (why) or cancelled."""
+@dataclass(frozen=True)
+class JobClaim:
+    """Whose attempt this is: every write of the worker lands only while it still holds it."""
+
+    owner: str
+    lease: timedelta
+    parent_pid: int
+
+
+def run_job(store: MetadataStore, blobs: BlobStore, job_id: str, claim: JobClaim) -> None:
+    """Run one job to an end state; the row says succeeded, failed (why) or cancelled.
+
+    A job cancelled or retaken meanwhile keeps what the canceller or new owner wrote:
+    this worker's conditional writes no longer land, and it stops.
+    """
     job = store.get_job(job_id)
-    with JobReporter(store, job_id, parent_pid) as reporter:
+    with JobReporter(store, job_id, claim.owner, claim.lease, claim.parent_pid) as reporter:
         try:
             reporter.log(f"attempt {job.attempts}: loading the pool and the target dataset")
             phase = time.perf_counter()
@@ -87,46 +107,60 @@ def run_job(store: MetadataStore, blobs: BlobStore, job_id: str, parent_pid: int
             )
             evaluated_s = time.perf_counter() - phase
             metrics = {**evaluation, "history": result.history}
-            if store.get_job(job_id).status is JobStatus.CANCELLED:
+            if reporter.should_stop():
                 raise OperationCancelledError("cancelled after merging, before registering")
             reporter.check_parent()
-            model = register_model(store, blobs, job_id, inputs, result, evaluation)
             test = evaluation["target_test"]
-            reporter.progress(1.0, reporter.loss)
-            reporter.log(
-                f"evaluated in {evaluated_s:.1f} s; registered model {model.id}: "
-                f"target-test ADE {test['merged']['ade']:.3f}, "
-                f"constant velocity {test['constant_velocity']['ade']:.3f}, best member "
-                f"(chosen on val) {test['best_member']['ade']:.3f}"
+            reporter.lines.append(
+                reporter.stamped(
+                    f"evaluated in {evaluated_s:.1f} s; registered model: "
+                    f"target-test ADE {test['merged']['ade']:.3f}, "
+                    f"constant velocity {test['constant_velocity']['ade']:.3f}, best member "
+                    f"(chosen on val) {test['best_member']['ade']:.3f}"
+                )
             )
-            store.update_job(
+            # Status, checkpoint and model in one transaction, only if still ours: a cancel
+            # that won leaves no model, and a cancel after this is refused.
+            store.complete_job(
                 job_id,
-                status=JobStatus.SUCCEEDED,
-                model_id=model.id,
-                metrics=metrics,
-                finished_at=now(),
+                claim.owner,
+                job_result(blobs, job_id, inputs, result, evaluation, metrics),
+                progress=1.0,
+                current_loss=reporter.loss,
+                log="\n".join(reporter.lines[-LOG_LINES_KEPT:]),
             )
         except OperationCancelledError:
-            reporter.log("stopped: cancelled on request")
-            store.update_job(job_id, finished_at=now())
-        except ImmpError as exc:
-            reporter.log(f"failed: {exc.code}: {exc.message}")
-            store.update_job(
+            # The cancel wrote the row; only a job still cancelled under this claim (not
+            # retaken by another owner) gets the line that its worker stopped.
+            reporter.lines.append(reporter.stamped("stopped: cancelled on request"))
+            store.end_job(
                 job_id,
-                status=JobStatus.FAILED,
-                error=f"{exc.code}: {exc.message}",
-                finished_at=now(),
+                claim.owner,
+                JobStatus.CANCELLED,
+                from_status=JobStatus.CANCELLED,
+                log="\n".join(reporter.lines[-LOG_LINES_KEPT:]),
             )
+        except ImmpError as exc:
+            reporter.lines.append(reporter.stamped(f"failed: {exc.code}: {exc.message}"))
+            _fail(store, job_id, claim, reporter, f"{exc.code}: {exc.message}")
         except Exception as exc:  # the row must say why, whatever broke
             for line in traceback.format_exc().splitlines()[-12:]:
                 reporter.lines.append(line)
-            reporter.log(f"failed: internal error {type(exc).__name__}")
-            store.update_job(
-                job_id,
-                status=JobStatus.FAILED,
-                error=f"internal_error: {type(exc).__name__}: {exc}",
-                finished_at=now(),
-            )
+            reporter.lines.append(reporter.stamped(f"failed: internal error {type(exc).__name__}"))
+            _fail(store, job_id, claim, reporter, f"internal_error: {type(exc).__name__}: {exc}")
+
+
+def _fail(
+    store: MetadataStore, job_id: str, claim: JobClaim, reporter: JobReporter, error: str
+) -> None:
+    store.end_job(
+        job_id,
+        claim.owner,
+        JobStatus.FAILED,
+        error=error,
+        finished_at=now(),
+        log="\n".join(reporter.lines[-LOG_LINES_KEPT:]),
+    )
 
 
 def load_inputs(store: MetadataStore, blobs: BlobStore, request: dict[str, Any]) -> JobInputs:
@@ -143,15 +177,15 @@ def _load(store: MetadataStore, blobs: BlobStore, checkpoint_id: str) -> Checkpo
     return load_checkpoint(blobs.get(store.get_checkpoint(checkpoint_id).blob_key))
 
 
-def register_model(
-    store: MetadataStore,
+def job_result(
     blobs: BlobStore,
     job_id: str,
     inputs: JobInputs,
     result: MergeResult,
     evaluation: dict[str, Any],
-) -> ModelRecord:
-    """The merged state as a `merged` checkpoint (blob, then row), then its model row."""
+    metrics: dict[str, Any],
+) -> JobResult:
+    """The merged state written as a `merged` checkpoint blob, and the rows to register."""
     labels = [member["label"] for member in result.lineage["members"]]
     ids_by_label = dict(zip(labels, inputs.member_ids, strict=True))
     weights = (
@@ -186,29 +220,26 @@ def register_model(
     data = checkpoint_to_bytes(
         Checkpoint(inputs.theta0.architecture, inputs.theta0.config, meta, result.state)
     )
-    # Blob before rows: a crash in between leaves an orphan blob the startup sweep removes.
+    # Blob before rows: a crash or a lost race in between leaves an orphan blob, which the
+    # sweep removes once it is older than the grace period.
     key = blobs.put(data)
-    record, _ = store.add_checkpoint(
-        NewCheckpoint(
-            sha256=sha256_hex(data),
-            architecture=inputs.theta0.architecture,
-            component=meta.component,
-            domain=meta.domain,
-            selection="merged",
-            epoch=None,
-            metrics=merged_metrics,
-            theta0_sha256=meta.theta0_sha256,
-            size=len(data),
-            blob_key=key,
-            config=inputs.theta0.config,
-        )
+    checkpoint = NewCheckpoint(
+        sha256=sha256_hex(data),
+        architecture=inputs.theta0.architecture,
+        component=meta.component,
+        domain=meta.domain,
+        selection="merged",
+        epoch=None,
+        metrics=merged_metrics,
+        theta0_sha256=meta.theta0_sha256,
+        size=len(data),
+        blob_key=key,
+        config=inputs.theta0.config,
     )
-    return store.add_model(
-        NewModel(
-            checkpoint_id=record.id,
-            job_id=job_id,
-            lineage=lineage,
-            weights=weights,
-            metrics=evaluation,
-        )
+    return JobResult(
+        checkpoint=checkpoint,
+        lineage=lineage,
+        weights=weights,
+        model_metrics=evaluation,
+        job_metrics=metrics,
     )

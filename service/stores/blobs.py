@@ -6,6 +6,7 @@ import hashlib
 import os
 import re
 import secrets
+import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -42,8 +43,9 @@ class BlobStore(ABC):
     def keys(self) -> Iterator[str]: ...
 
     @abstractmethod
-    def sweep(self, keep: set[str]) -> list[str]:
-        """Delete unfinished writes and every blob not in `keep`; return what went."""
+    def sweep(self, keep: set[str], grace_seconds: float) -> list[str]:
+        """Delete unfinished writes and blobs not in `keep`, of those untouched for
+        `grace_seconds` (younger ones may belong to a row being written); return what went."""
 
     @abstractmethod
     def check_writable(self) -> None:
@@ -71,6 +73,8 @@ class FileBlobStore(BlobStore):
         key = sha256_hex(data)
         path = self._path(key)
         if path.exists():
+            # A fresh put of old bytes: the sweep's grace period starts again for them.
+            os.utime(path)
             return key
         path.parent.mkdir(parents=True, exist_ok=True)
         temp = path.parent / f"{TEMP_PREFIX}{secrets.token_hex(8)}"
@@ -104,12 +108,13 @@ class FileBlobStore(BlobStore):
             if SHA256_KEY.fullmatch(path.name) and path.parent.name == path.name[:2]:
                 yield path.name
 
-    def sweep(self, keep: set[str]) -> list[str]:
+    def sweep(self, keep: set[str], grace_seconds: float) -> list[str]:
         removed: list[str] = []
         if not self.root.is_dir():
             return removed
+        cutoff = time.time() - grace_seconds
         for path in sorted(self.root.rglob("*")):
-            if not path.is_file():
+            if not path.is_file() or path.stat().st_mtime > cutoff:
                 continue
             is_blob = SHA256_KEY.fullmatch(path.name) and path.parent.name == path.name[:2]
             if path.name.startswith(TEMP_PREFIX) or (is_blob and path.name not in keep):

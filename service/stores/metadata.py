@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from datetime import datetime, timedelta
 from typing import Any
 
 from pydantic import BaseModel, Field
@@ -10,6 +11,7 @@ from pydantic import BaseModel, Field
 from service.stores.records import (
     CheckpointRecord,
     DatasetRecord,
+    JobResult,
     JobStatus,
     MergeJobRecord,
     ModelAliasRecord,
@@ -127,6 +129,52 @@ class MetadataStore(ABC):
     @abstractmethod
     def query_jobs(self, query: JobQuery) -> Page[MergeJobRecord]:
         """Jobs in `query.sort` order (`-created_at`: newest first)."""
+
+    # Job state transitions: each is one conditional write (UPDATE ... WHERE status IN
+    # (...) AND owner = ...), so of two racing callers exactly one wins and the other
+    # learns it from the result, whatever replica or worker process each runs in.
+    @abstractmethod
+    def claim_jobs(self, owner: str, limit: int, lease: timedelta) -> list[MergeJobRecord]:
+        """Up to `limit` queued jobs, oldest first, now running under `owner` with one more
+        attempt and a lease until now + `lease`; a job is claimed by one caller only."""
+
+    @abstractmethod
+    def renew_job(self, job_id: str, owner: str, lease: timedelta, **changes: Any) -> bool:
+        """Extend the lease to now + `lease` (and set `changes`) while the job runs under
+        `owner`; False once it does not (cancelled, or retaken after the lease ran out)."""
+
+    @abstractmethod
+    def end_job(
+        self,
+        job_id: str,
+        owner: str | None,
+        status: JobStatus,
+        *,
+        from_status: JobStatus = JobStatus.RUNNING,
+        lease_expired_by: datetime | None = None,
+        **changes: Any,
+    ) -> MergeJobRecord | None:
+        """`from_status` (running) -> `status` (queued again, or failed) with `changes`, only
+        while the job is `owner`'s (and, given `lease_expired_by`, its lease ran out before
+        then); None if it is not. Clears the owner and lease. A worker that stopped for a
+        cancel records that with `from_status` = `status` = cancelled."""
+
+    @abstractmethod
+    def complete_job(
+        self, job_id: str, owner: str, result: JobResult, **changes: Any
+    ) -> ModelRecord | None:
+        """In one transaction: running -> succeeded, the merged checkpoint's row and the
+        model's row; None, with nothing written, once the job no longer runs under `owner`."""
+
+    @abstractmethod
+    def cancel_job(self, job_id: str, error: str) -> MergeJobRecord:
+        """queued or running -> cancelled; NotFoundError, or ConflictError `conflict` if
+        the job already ended (a finished job is never marked cancelled). The owner stays,
+        so its worker, which now stops, can still say so in the log."""
+
+    @abstractmethod
+    def expired_jobs(self, now: datetime, limit: int = 100) -> list[MergeJobRecord]:
+        """Running jobs whose lease ran out before `now` (or that never had one)."""
 
     @abstractmethod
     def add_model(self, new: NewModel) -> ModelRecord: ...

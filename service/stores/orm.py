@@ -99,6 +99,9 @@ class MergeJobRow(Base):
     started_at: Mapped[datetime | None]
     finished_at: Mapped[datetime | None]
     heartbeat_at: Mapped[datetime | None]
+    # Who runs it (a claim token) and until when; only that owner's writes land (0004).
+    owner: Mapped[str | None] = mapped_column(String(64))
+    lease_expires_at: Mapped[datetime | None]
 
 
 class ModelRow(Base):

@@ -86,6 +86,8 @@ class MergeJobRecord(Record):
     started_at: datetime | None
     finished_at: datetime | None
     heartbeat_at: datetime | None
+    owner: str | None
+    lease_expires_at: datetime | None
 
 
 class NewModel(Record):
@@ -101,6 +103,16 @@ class NewModel(Record):
 class ModelRecord(NewModel):
     id: str
     created_at: datetime
+
+
+class JobResult(Record):
+    """What a succeeded job registers in one transaction with its final status."""
+
+    checkpoint: NewCheckpoint  # the merged weights, blob already written
+    lineage: dict[str, Any]
+    weights: dict[str, dict[str, float]] | None
+    model_metrics: dict[str, Any]
+    job_metrics: dict[str, Any]
 
 
 class ModelVersionRecord(Record):

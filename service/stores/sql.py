@@ -8,11 +8,22 @@ import json
 import secrets
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from datetime import datetime
+from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Any, TypeVar
 
-from sqlalchemy import ColumnElement, Engine, Select, create_engine, event, func, select, tuple_
+from sqlalchemy import (
+    ColumnElement,
+    Engine,
+    Select,
+    create_engine,
+    event,
+    func,
+    or_,
+    select,
+    tuple_,
+    update,
+)
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import ArgumentError, IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
@@ -43,6 +54,7 @@ from service.stores.orm import (
 from service.stores.records import (
     CheckpointRecord,
     DatasetRecord,
+    JobResult,
     JobStatus,
     MergeJobRecord,
     ModelAliasRecord,
@@ -330,13 +342,11 @@ class SqlMetadataStore(MetadataStore):
             return _job_record(row)
 
     def update_job(self, job_id: str, **changes: Any) -> MergeJobRecord:
-        unknown = set(changes) - (set(MergeJobRecord.model_fields) - {"id"})
-        if unknown:
-            raise ValueError(f"not merge job fields: {sorted(unknown)}")
+        values = _job_values(changes)
         with self._session() as session:
             row = _existing(session, MergeJobRow, job_id, lock=True)
-            for name, value in changes.items():
-                setattr(row, name, value.value if isinstance(value, JobStatus) else value)
+            for name, value in values.items():
+                setattr(row, name, value)
             session.flush()
             return _job_record(row)
 
@@ -346,6 +356,147 @@ class SqlMetadataStore(MetadataStore):
             stmt = stmt.where(MergeJobRow.status.in_([s.value for s in query.statuses]))
         columns = {key: getattr(MergeJobRow, key) for key in JOB_SORT_KEYS}
         return self._page(stmt, MergeJobRow, columns, query, _job_record)
+
+    def claim_jobs(self, owner: str, limit: int, lease: timedelta) -> list[MergeJobRecord]:
+        started = utcnow()
+        # SKIP LOCKED (PostgreSQL): replicas claiming at once lock different rows instead of
+        # waiting on each other. The ids are read first, in the claim's own transaction:
+        # inside `UPDATE ... WHERE id IN (subquery)` PostgreSQL may run the subquery again
+        # per row and, skipping locked rows, claim more than `limit`. SQLite ignores the
+        # clause; its one writer at a time and the status condition keep the claim unique.
+        oldest_queued = (
+            select(MergeJobRow.id)
+            .where(MergeJobRow.status == JobStatus.QUEUED.value)
+            .order_by(MergeJobRow.created_at, MergeJobRow.id)
+            .limit(limit)
+            .with_for_update(skip_locked=True)
+        )
+        with self._session() as session:
+            candidates = list(session.scalars(oldest_queued))
+            if not candidates:
+                return []
+            claimed = list(
+                session.scalars(
+                    update(MergeJobRow)
+                    .where(
+                        MergeJobRow.id.in_(candidates),
+                        MergeJobRow.status == JobStatus.QUEUED.value,
+                    )
+                    .values(
+                        status=JobStatus.RUNNING.value,
+                        owner=owner,
+                        attempts=MergeJobRow.attempts + 1,
+                        started_at=started,
+                        heartbeat_at=started,
+                        lease_expires_at=started + lease,
+                        error=None,
+                    )
+                    .returning(MergeJobRow.id),
+                    execution_options=_NO_SYNC,
+                )
+            )
+            rows = session.scalars(
+                select(MergeJobRow)
+                .where(MergeJobRow.id.in_(claimed))
+                .order_by(MergeJobRow.created_at, MergeJobRow.id)
+            )
+            return [_job_record(row) for row in rows]
+
+    def renew_job(self, job_id: str, owner: str, lease: timedelta, **changes: Any) -> bool:
+        values = {**_job_values(changes), "lease_expires_at": utcnow() + lease}
+        with self._session() as session:
+            return _transition(session, job_id, [JobStatus.RUNNING], values, owner=owner)
+
+    def end_job(
+        self,
+        job_id: str,
+        owner: str | None,
+        status: JobStatus,
+        *,
+        from_status: JobStatus = JobStatus.RUNNING,
+        lease_expired_by: datetime | None = None,
+        **changes: Any,
+    ) -> MergeJobRecord | None:
+        values = {
+            **_job_values(changes),
+            "status": status.value,
+            "owner": None,
+            "lease_expires_at": None,
+        }
+        with self._session() as session:
+            ended = _transition(
+                session,
+                job_id,
+                [from_status],
+                values,
+                owner=owner,
+                lease_expired_by=lease_expired_by,
+            )
+            return _job_record(_existing(session, MergeJobRow, job_id)) if ended else None
+
+    def complete_job(
+        self, job_id: str, owner: str, result: JobResult, **changes: Any
+    ) -> ModelRecord | None:
+        finished = utcnow()
+        values = {
+            **_job_values(changes),
+            "status": JobStatus.SUCCEEDED.value,
+            "metrics": result.job_metrics,
+            "finished_at": finished,
+            "owner": None,
+            "lease_expires_at": None,
+        }
+        with self._session() as session:
+            # The status flips first: a cancel that lands before it leaves no model, one that
+            # comes after finds the job ended and is refused.
+            if not _transition(session, job_id, [JobStatus.RUNNING], values, owner=owner):
+                return None
+            checkpoint = session.scalars(
+                select(CheckpointRow).filter_by(sha256=result.checkpoint.sha256)
+            ).one_or_none()
+            if checkpoint is None:
+                checkpoint = CheckpointRow(
+                    id=new_id("ck_"), created_at=finished, **result.checkpoint.model_dump()
+                )
+                session.add(checkpoint)
+            model = ModelRow(
+                id=new_id("mdl_"),
+                created_at=finished,
+                checkpoint_id=checkpoint.id,
+                job_id=job_id,
+                lineage=result.lineage,
+                weights=result.weights,
+                metrics=result.model_metrics,
+            )
+            session.add(model)
+            session.flush()
+            _existing(session, MergeJobRow, job_id).model_id = model.id
+            return _model_record(model)
+
+    def cancel_job(self, job_id: str, error: str) -> MergeJobRecord:
+        values = {
+            "status": JobStatus.CANCELLED.value,
+            "error": error,
+            "finished_at": utcnow(),
+            "lease_expires_at": None,
+        }
+        with self._session() as session:
+            cancellable = [JobStatus.QUEUED, JobStatus.RUNNING]
+            cancelled = _transition(session, job_id, cancellable, values)
+            row = _existing(session, MergeJobRow, job_id)
+            if not cancelled:
+                raise ConflictError(f"job '{job_id}' already ended ({row.status})", code="conflict")
+            return _job_record(row)
+
+    def expired_jobs(self, now: datetime, limit: int = 100) -> list[MergeJobRecord]:
+        stmt = (
+            select(MergeJobRow)
+            .where(MergeJobRow.status == JobStatus.RUNNING.value, _lease_expired(now))
+            .order_by(MergeJobRow.created_at, MergeJobRow.id)
+            .limit(limit)
+        )
+        with self._session() as session:
+            return [_job_record(row) for row in session.scalars(stmt)]
 
     def add_model(self, new: NewModel) -> ModelRecord:
         row = ModelRow(id=new_id("mdl_"), created_at=utcnow(), **new.model_dump())
@@ -488,6 +639,54 @@ class SqlMetadataStore(MetadataStore):
             keys = set(session.scalars(select(CheckpointRow.blob_key)))
             keys.update(session.scalars(select(DatasetRow.sha256)))
         return keys
+
+
+# Conditional UPDATEs touch rows the session has not loaded; nothing to keep in sync.
+_NO_SYNC = {"synchronize_session": False}
+
+
+def _job_values(changes: dict[str, Any]) -> dict[str, Any]:
+    unknown = set(changes) - (set(MergeJobRecord.model_fields) - {"id"})
+    if unknown:
+        raise ValueError(f"not merge job fields: {sorted(unknown)}")
+    return {k: v.value if isinstance(v, JobStatus) else v for k, v in changes.items()}
+
+
+def _lease_expired(by: datetime) -> ColumnElement[bool]:
+    # No lease: left running by a server from before revision 0004, so nobody renews it.
+    return or_(MergeJobRow.lease_expires_at.is_(None), MergeJobRow.lease_expires_at < by)
+
+
+def _transition(
+    session: Session,
+    job_id: str,
+    from_statuses: list[JobStatus],
+    values: dict[str, Any],
+    *,
+    owner: str | None = None,
+    lease_expired_by: datetime | None = None,
+) -> bool:
+    """One conditional UPDATE of the job; True if this caller's change is the one that landed.
+
+    `owner` None means any owner for a cancel (no lease condition) and "no owner" for a
+    recovery of a job whose lease expired (rows from before revision 0004).
+    """
+    conditions = [
+        MergeJobRow.id == job_id,
+        MergeJobRow.status.in_([s.value for s in from_statuses]),
+    ]
+    if owner is not None:
+        conditions.append(MergeJobRow.owner == owner)
+    elif lease_expired_by is not None:
+        conditions.append(MergeJobRow.owner.is_(None))
+    if lease_expired_by is not None:
+        conditions.append(_lease_expired(lease_expired_by))
+    result = session.execute(
+        update(MergeJobRow).where(*conditions).values(**values), execution_options=_NO_SYNC
+    )
+    if result.rowcount == 0:  # type: ignore[attr-defined]
+        _existing(session, MergeJobRow, job_id)  # NotFoundError for an unknown id
+    return bool(result.rowcount == 1)  # type: ignore[attr-defined]
 
 
 def _parse_time(value: Any) -> datetime:

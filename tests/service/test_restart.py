@@ -1,7 +1,8 @@
 """Crashes: SIGKILL the server during a merge job and during an upload, then restart it.
 
 After each restart: no blob without its row, no row without its blob, and the job is
-re-run (first crash) or failed with the reason (second crash of the same job).
+re-run (first crash) or failed with the reason (second crash of the same job) once its
+lease has run out.
 """
 
 from __future__ import annotations
@@ -22,6 +23,9 @@ from service.stores.metadata import metadata_store_for_url
 from service.stores.records import Role
 
 THOR3 = data_root() / "thor" / "thor3" / "exp-3-run-2.csv"
+# A short lease, so the restarted server retakes the dead one's job soon; no sweep grace,
+# so the crash's leftovers are swept at the restart (one server owns this data dir).
+CRASH_ENV = {"IMMP_JOB_LEASE_SECONDS": "3", "IMMP_BLOB_SWEEP_GRACE_SECONDS": "0"}
 
 
 def blob_consistency(data_dir: Path) -> tuple[set[str], set[str]]:
@@ -56,7 +60,7 @@ def test_kill_during_job_and_upload(tmp_path, spawn_server, tiny_models, upload_
     auth = {"Authorization": f"Bearer {token}"}
     http = httpx.Client(timeout=60)
 
-    server = spawn_server(data_dir)
+    server = spawn_server(data_dir, env=CRASH_ENV)
     ids = []
     members = [tiny_models.member(d) for d in ("eth", "hotel")]
     for ckpt in (tiny_models.theta0, *members):
@@ -84,7 +88,7 @@ def test_kill_during_job_and_upload(tmp_path, spawn_server, tiny_models, upload_
     )
     server.kill()
     time.sleep(1.0)  # the orphaned worker notices its parent is gone and exits
-    server = spawn_server(data_dir)
+    server = spawn_server(data_dir, env=CRASH_ENV)
     state = wait_job(
         http, server.url, job_id, auth, lambda j: j["attempts"] == 2 and j["progress"] > 0
     )
@@ -127,9 +131,9 @@ def test_kill_during_job_and_upload(tmp_path, spawn_server, tiny_models, upload_
     server.kill()
     uploader.join(timeout=30)
     time.sleep(1.0)
-    server = spawn_server(data_dir)
+    server = spawn_server(data_dir, env=CRASH_ENV)
     # Two attempts died with their server: the job is failed, with the reason.
-    state = job(http, server.url, job_id, auth)
+    state = wait_job(http, server.url, job_id, auth, lambda j: j["status"] != "running")
     assert state["status"] == "failed"
     assert state["error"].startswith("worker_died:") and "attempt 2 of 2" in state["error"]
     assert state["model_id"] is None

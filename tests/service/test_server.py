@@ -1,10 +1,12 @@
-"""The server process: refuses an old schema, sweeps crash leftovers at startup, health,
+"""The server process: refuses an old schema, sweeps old crash leftovers at startup, health,
 metrics, OpenAPI, and a problem+json 500 without internals for an unexpected error."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import httpx
@@ -81,9 +83,19 @@ def test_restart_sweeps_orphan_blobs_and_temp_files_but_keeps_registered_ones(
     orphan_path.write_bytes(orphan)
     temp_path = blobs / kept[:2] / ".tmp-0123456789abcdef"
     temp_path.write_bytes(b"half a checkpoint")
+    # Left by the crash two hours ago (past the grace period of the default settings).
+    two_hours_ago = time.time() - 7200
+    for path in (orphan_path, temp_path):
+        os.utime(path, (two_hours_ago, two_hours_ago))
+    # Written a moment ago by another replica whose row is not in yet: it must survive.
+    in_flight = b"another replica's upload between blob and row"
+    in_flight_path = blobs / sha256_hex(in_flight)[:2] / sha256_hex(in_flight)
+    in_flight_path.parent.mkdir(parents=True, exist_ok=True)
+    in_flight_path.write_bytes(in_flight)
 
     server = spawn_server(settings.state_dir)
     assert not orphan_path.exists() and not temp_path.exists()
+    assert in_flight_path.is_file()
     assert (blobs / kept[:2] / kept).is_file()
     download = httpx.get(
         f"{server.url}/checkpoints/{r.json()['id']}/file",

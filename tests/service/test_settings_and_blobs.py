@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import time
 from pathlib import Path
 
 import pytest
@@ -55,21 +56,34 @@ def test_put_is_content_addressed_idempotent_and_leaves_no_temp_file(tmp_path: P
     key = store.put(b"abc")
     assert key == sha256_hex(b"abc")
     path = tmp_path / "blobs" / key[:2] / key
-    mtime = os.stat(path).st_mtime_ns
-    assert store.put(b"abc") == key and os.stat(path).st_mtime_ns == mtime
+    inode = os.stat(path).st_ino
+    # The second put writes nothing (same file, not a rename over it); it only touches it.
+    assert store.put(b"abc") == key and os.stat(path).st_ino == inode
     assert [p.name for p in (tmp_path / "blobs").rglob("*") if p.is_file()] == [key]
     assert store.get(key) == b"abc" and list(store.keys()) == [key]
     store.delete(key)
     assert not store.exists(key)
 
 
-def test_sweep_keeps_referenced_blobs_only(tmp_path: Path) -> None:
+def test_sweep_removes_only_unreferenced_blobs_older_than_the_grace(tmp_path: Path) -> None:
     store = FileBlobStore(tmp_path)
-    keep, drop = store.put(b"keep"), store.put(b"drop")
+    keep, drop, young = store.put(b"keep"), store.put(b"drop"), store.put(b"in flight")
     (tmp_path / keep[:2] / ".tmp-feedbeef").write_bytes(b"partial")
-    removed = store.sweep({keep})
+    (tmp_path / keep[:2] / ".tmp-0badcafe").write_bytes(b"another replica, still writing")
+    two_hours_ago = time.time() - 7200
+    for old in (keep, drop):
+        os.utime(tmp_path / old[:2] / old, (two_hours_ago, two_hours_ago))
+    os.utime(tmp_path / keep[:2] / ".tmp-feedbeef", (two_hours_ago, two_hours_ago))
+    removed = store.sweep({keep}, grace_seconds=3600)
     assert sorted(removed) == sorted([f"{drop[:2]}/{drop}", f"{keep[:2]}/.tmp-feedbeef"])
-    assert list(store.keys()) == [keep]
+    assert sorted(store.keys()) == sorted([keep, young])
+    # Putting old bytes again (a re-upload whose row is not written yet) restarts the grace.
+    os.utime(tmp_path / young[:2] / young, (two_hours_ago, two_hours_ago))
+    assert store.put(b"in flight") == young
+    assert store.sweep({keep}, grace_seconds=3600) == []
+    assert sorted(store.sweep(set(), grace_seconds=0)) == sorted(
+        [f"{keep[:2]}/{keep}", f"{young[:2]}/{young}", f"{keep[:2]}/.tmp-0badcafe"]
+    )
 
 
 @pytest.mark.parametrize("key", ["../../etc/passwd", "ab", "A" * 64, "g" * 64])

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from immp_core.experiment.budget import Budget
-from immp_core.experiment.plots import plot_weight_heatmap
+from immp_core.experiment.plots import plot_source_ranking, plot_weight_heatmap
 from immp_core.experiment.report import summarise, write_reports
 from immp_core.experiment.runner import ExperimentResult, MethodRun
 
@@ -64,3 +64,42 @@ def test_weight_heatmap_is_a_png(tmp_path: Path) -> None:
     out = tmp_path / "w.png"
     plot_weight_heatmap(weights, out, "test")
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_reports_rank_the_sources_by_summed_weight_beside_zero_shot_val_ade(
+    tmp_path: Path,
+) -> None:
+    result = _result()
+    result.sources = ["crowdnav", "thor"]
+    result.source_val_ade = {"crowdnav": 0.8, "thor": 0.4}
+    for run, thor_weight in zip(
+        [r for r in result.runs if r.method == "immp"], (0.6, 0.1), strict=True
+    ):
+        run.weights = {
+            "crowdnav/best_ade": {"ego": 0.2, "surr": 0.1},
+            "thor/best_ade": {"ego": thor_weight, "surr": 0.0},
+        }
+    write_reports(result, tmp_path, command="immp experiment", wall_seconds=1)
+    payload = json.loads((tmp_path / "results.json").read_text())
+    assert payload["source_val_ade"] == {"crowdnav": 0.8, "thor": 0.4}
+    rankings = payload["source_ranking"]
+    assert [(r["method"], r["seed"], r["spearman"]) for r in rankings] == [
+        ("immp", 0, pytest.approx(1.0)),
+        ("immp", 1, pytest.approx(-1.0)),
+    ]
+    assert rankings[0]["total_weight"] == pytest.approx({"crowdnav": 0.3, "thor": 0.6})
+    table = (tmp_path / "results.md").read_text()
+    assert "| Source | Zero-shot val ADE ↓ | Σw seed 0 | Σw seed 1 |" in table
+    assert "| thor | 0.4000 | 0.600 | 0.100 |" in table
+    assert "seed 0 1.00, seed 1 -1.00; mean 0.00." in table
+    out = tmp_path / "ranking.png"
+    plot_source_ranking(rankings[0], out, "test")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_reports_give_the_pool_interval_the_backbone_used(tmp_path: Path) -> None:
+    result = _result()
+    result.architecture, result.budget = "dtpp", Budget(interval=2)
+    write_reports(result, tmp_path, command="immp experiment", wall_seconds=1)
+    assert "interval=1 (dtpp's; the budget's 2)" in (tmp_path / "results.md").read_text()
+    assert json.loads((tmp_path / "results.json").read_text())["pool_interval"] == 1

@@ -1,5 +1,6 @@
 """The runner's methods on a tiny real pool: no choice reads the target test split, and
-IMMP's weights learn on the target train split (val only selects)."""
+IMMP's weights learn on the target train split (val only selects); the sources' zero-shot
+scores beside IMMP's weights (Fig. 3) are target val ones."""
 
 from __future__ import annotations
 
@@ -11,8 +12,10 @@ import pytest
 import torch
 
 from immp_core.data.domains import load_split
+from immp_core.evaluate import evaluate
 from immp_core.experiment import runner
 from immp_core.experiment.budget import Budget
+from immp_core.experiment.ranking import zero_shot_val_ade
 from immp_core.experiment.runner import METHODS, _run_seed
 from immp_core.merge import run_merge
 from immp_core.pool import load_pool
@@ -103,3 +106,11 @@ def test_no_method_reads_the_test_split_and_immp_learns_on_train(
     assert [method for method, _, _ in merges] == ["average", "task_arithmetic", "ties", "immp"]
     for _, target_train, target_val in merges:
         assert target_train is splits["train"] and target_val is splits["val"]
+
+
+def test_zero_shot_source_ade_is_measured_on_target_val(pool_dir: Path) -> None:
+    val = load_split("thor", "val")
+    val = val.subset(np.arange(min(len(val), 64)))
+    best = load_pool(pool_dir, selections=["best_ade"]).members
+    scores = zero_shot_val_ade(best, {"val": val, "test": SealedSplit()}, torch.device("cpu"))
+    assert scores == {SOURCE: evaluate(best[0].build_model(), val)["ade"]}

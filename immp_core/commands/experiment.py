@@ -10,8 +10,12 @@ from pathlib import Path
 
 from immp_core.data.domains import load_split
 from immp_core.experiment.budget import GRANULARITIES, POOL_COMPOSITIONS, Budget
-from immp_core.experiment.plots import plot_sample_plans, plot_weight_heatmap
-from immp_core.experiment.report import write_reports
+from immp_core.experiment.plots import (
+    plot_sample_plans,
+    plot_source_ranking,
+    plot_weight_heatmap,
+)
+from immp_core.experiment.report import source_rankings, write_reports
 from immp_core.experiment.runner import run_experiment
 from immp_core.losses import IMITATION_LOSSES
 
@@ -99,6 +103,11 @@ def experiment(args: argparse.Namespace) -> int:
     if immp_runs and immp_runs[0].weights:
         plot_weight_heatmap(
             immp_runs[0].weights, args.out / "weights.png", f"IMMP merge weights, {title} (seed 0)"
+        )
+    immp_rankings = [r for r in source_rankings(result) if r["method"] == "immp"]
+    if immp_rankings and immp_rankings[0]["val_ade"]:
+        plot_source_ranking(
+            immp_rankings[0], args.out / "ranking.png", f"IMMP sources, {title} (seed 0)"
         )
     chosen = ("Constant velocity", "Target only", "Ensemble-WTA", "IMMP", "IMMP + Finetune")
     plot_sample_plans(

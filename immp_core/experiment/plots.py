@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections import defaultdict
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -41,6 +42,27 @@ def plot_weight_heatmap(weights: dict[str, dict[str, float]], out: Path, title: 
                 ax.text(j, i, f"{value:.2f}", ha="center", va="center", fontsize=7)
         fig.colorbar(image, ax=ax, shrink=0.8)
     fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def plot_source_ranking(ranking: dict[str, Any], out: Path, title: str) -> None:
+    """The paper's Fig. 3: summed merge weight per source beside its zero-shot val ADE,
+    sources ordered best zero-shot first; `ranking` is one `source_ranking` answer."""
+    val_ade = ranking["val_ade"]
+    sources = sorted(val_ade, key=val_ade.__getitem__)
+    rho = ranking["spearman"]
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 0.45 * len(sources) + 2.2), sharey=True)
+    positions = np.arange(len(sources))
+    left.barh(positions, [ranking["total_weight"][s] for s in sources], color="tab:blue")
+    left.set_yticks(positions, sources)
+    left.invert_yaxis()
+    left.set_xlabel("learned merge weight, summed per source")
+    right.barh(positions, [val_ade[s] for s in sources], color="tab:orange")
+    right.set_xlabel("zero-shot ADE on the target val split (m)")
+    rho_text = "undefined" if rho is None else f"{rho:.2f}"
+    fig.suptitle(f"{title}: Spearman rho (higher weight vs lower ADE) = {rho_text}")
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)

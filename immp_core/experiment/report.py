@@ -11,7 +11,9 @@ from typing import Any
 
 import numpy as np
 
+from immp_core.experiment.ranking import source_ranking
 from immp_core.experiment.runner import ExperimentResult
+from immp_core.models.registry import architecture_class
 
 TABLE_METRICS = ("ade", "cr", "fde", "mr", "jerk")  # the paper's column order, then jerk
 CR_NOTE = (
@@ -43,6 +45,55 @@ def summarise(result: ExperimentResult) -> list[dict[str, Any]]:
     return rows
 
 
+def source_rankings(result: ExperimentResult) -> list[dict[str, Any]]:
+    """For every run with learned weights (IMMP, each seed and granularity): its weights
+    summed per source and rho against the sources' zero-shot target val ADE."""
+    last_stage = architecture_class(result.architecture).stages[-1]
+    return [
+        {"method": run.method, "seed": run.seed}
+        | source_ranking(run.weights, result.source_val_ade, last_stage)
+        for run in result.runs
+        if run.weights
+    ]
+
+
+def _ranking_lines(rankings: list[dict[str, Any]], val_ade: dict[str, float]) -> list[str]:
+    """The Fig. 3 section of results.md: module-level IMMP, one weight column per seed."""
+    runs = [r for r in rankings if r["method"] == "immp"]
+    if not runs or not val_ade:
+        return []
+    rhos = [r["spearman"] for r in runs if r["spearman"] is not None]
+    columns = " | ".join(f"Σw seed {r['seed']}" for r in runs)
+    lines = [
+        "## Source ranking (the paper's Fig. 3)",
+        "",
+        "IMMP's learned weights summed per source (all module groups and stages) beside each "
+        "source's zero-shot target VAL ADE (its best-ADE checkpoint as it is).",
+        "",
+        f"| Source | Zero-shot val ADE ↓ | {columns} |",
+        "|---|---|" + "---|" * len(runs),
+    ]
+    for source in sorted(val_ade, key=val_ade.__getitem__):
+        weights = " | ".join(f"{r['total_weight'].get(source, 0.0):.3f}" for r in runs)
+        lines.append(f"| {source} | {val_ade[source]:.4f} | {weights} |")
+    per_seed = ", ".join(
+        f"seed {r['seed']} " + ("undefined" if r["spearman"] is None else f"{r['spearman']:.2f}")
+        for r in runs
+    )
+    mean = f"; mean {np.mean(rhos):.2f}" if rhos else ""
+    lines += ["", f"Spearman rho (higher Σw vs lower zero-shot val ADE): {per_seed}{mean}.", ""]
+    return lines
+
+
+def _budget_text(result: ExperimentResult) -> str:
+    """The budget as run: `interval` is the one the pool kept (`Budget.pool_interval`)."""
+    fields = asdict(result.budget)
+    used = result.budget.pool_interval(result.architecture)
+    if used != fields["interval"]:
+        fields["interval"] = f"{used} ({result.architecture}'s; the budget's {fields['interval']})"
+    return ", ".join(f"{k}={v}" for k, v in fields.items())
+
+
 def _cell(row: dict[str, Any], metric: str) -> str:
     fmt = "{:.2e}" if metric == "cr" else "{:.4f}"
     text = fmt.format(row[metric])
@@ -54,6 +105,7 @@ def write_reports(
 ) -> list[dict[str, Any]]:
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = summarise(result)
+    rankings = source_rankings(result)
     payload = {
         "target": result.target,
         "architecture": result.architecture,
@@ -65,9 +117,12 @@ def write_reports(
         "command": command,
         "wall_seconds": wall_seconds,
         "pool_seconds": result.pool_seconds,
+        "pool_interval": result.budget.pool_interval(result.architecture),
         "cr_definition": CR_NOTE,
         "summary": rows,
         "runs": [asdict(run) for run in result.runs],
+        "source_val_ade": result.source_val_ade,
+        "source_ranking": rankings,
     }
     (out_dir / "results.json").write_text(json.dumps(payload, indent=1))
     with (out_dir / "results.csv").open("w", newline="") as handle:
@@ -95,10 +150,11 @@ def write_reports(
         "",
         CR_NOTE,
         "",
+        *_ranking_lines(rankings, result.source_val_ade),
         f"Command: `{command}`",
         "",
         f"Wall time: {wall_seconds / 60:.1f} min (pool building {result.pool_seconds / 60:.1f} "
-        "min of it). Budget: " + ", ".join(f"{k}={v}" for k, v in asdict(result.budget).items()),
+        "min of it). Budget: " + _budget_text(result),
         "",
         "Backbone config: " + ", ".join(f"{k}={v}" for k, v in sorted(result.config.items())),
         "",

@@ -23,6 +23,7 @@ from immp_core.device import resolve_device
 from immp_core.evaluate import PlanFunction, evaluate
 from immp_core.experiment import training_baselines
 from immp_core.experiment.budget import POOL_SEED, Budget
+from immp_core.experiment.ranking import zero_shot_val_ade
 from immp_core.merge import run_merge
 from immp_core.merge.ensemble import ensemble_avg, ensemble_wta
 from immp_core.models.base import Planner
@@ -70,6 +71,8 @@ class ExperimentResult:
     pool_seconds: float = 0.0
     config: dict[str, Any] = field(default_factory=dict)  # the backbone's, from theta_0
     plans: dict[str, torch.Tensor] = field(default_factory=dict)  # seed 0 test plans
+    # Each source's best-ADE checkpoint on the target VAL split (the paper's Fig. 3).
+    source_val_ade: dict[str, float] = field(default_factory=dict)
 
 
 def build_pool(
@@ -135,6 +138,7 @@ def run_experiment(
         budget,
         pool_seconds=pool_seconds,
         config=dict(pool.theta0.config),
+        source_val_ade=zero_shot_val_ade(per_source_best, splits, target_device),
     )
 
     def record(

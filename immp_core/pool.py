@@ -2,10 +2,14 @@
 
 Layout of a pool directory:
 - `theta0.safetensors`: the initial weights every member was trained from,
-- `<domain>-<selection>[-e<epoch>].safetensors`: one file per member (interval
-  checkpoints carry their epoch, best-of selections do not),
-- `manifest.json`: one entry per file (path, architecture, domain, selection, epoch,
-  metrics, sha256 of the file, state_sha256 of its tensors, theta0_sha256, aliases).
+- `<domain>-[<component>-]<selection>[-e<epoch>].safetensors`: one file per member
+  (interval checkpoints carry their epoch, best-of selections do not; the component,
+  the training stage that made the member, is named unless it is the last stage, so
+  GameTheoretic forecaster members read `<domain>-forecaster-best_ade.safetensors`),
+- `manifest.json`: one entry per file (path, architecture, component, domain,
+  selection, epoch, metrics, sha256 of the file, state_sha256 of its tensors,
+  theta0_sha256, aliases). Entries written before members had components lack the
+  field (their members are all of the last stage; the file's own header names it).
 
 Identical tensors are stored and counted once: when several roles of one training run
 hold the same state (the best-ADE epoch is often also the best-FDE one and an interval
@@ -37,6 +41,7 @@ from immp_core.checkpoints import (
     state_sha256,
 )
 from immp_core.errors import CheckpointError, IncompatibleCheckpointsError
+from immp_core.models.registry import architecture_class
 
 THETA0_FILE = "theta0.safetensors"
 MANIFEST_FILE = "manifest.json"
@@ -54,11 +59,25 @@ class Pool:
     def theta0_sha256(self) -> str:
         return self.theta0.meta.theta0_sha256
 
+    def last_stage_members(self) -> list[Checkpoint]:
+        """The members of the backbone's last training stage: the ones that plan."""
+        return [m for m in self.members if m.meta.component == self.last_stage]
+
+    def earlier_stage_members(self) -> list[Checkpoint]:
+        """Members of an earlier stage (GameTheoretic forecaster checkpoints)."""
+        return [m for m in self.members if m.meta.component != self.last_stage]
+
+    @property
+    def last_stage(self) -> str:
+        return architecture_class(self.theta0.architecture).stages[-1]
+
 
 def member_filename(ckpt: Checkpoint) -> str:
     meta = ckpt.meta
     suffix = f"-e{meta.epoch}" if meta.selection == "epoch" else ""
-    return f"{meta.domain}-{meta.selection}{suffix}.safetensors"
+    last_stage = architecture_class(ckpt.architecture).stages[-1]
+    component = "" if meta.component == last_stage else f"{meta.component}-"
+    return f"{meta.domain}-{component}{meta.selection}{suffix}.safetensors"
 
 
 def read_manifest(pool_dir: str | Path) -> dict[str, Any]:
@@ -199,6 +218,7 @@ class _Written:
 def _role(ckpt: Checkpoint) -> dict[str, Any]:
     meta = ckpt.meta
     return {
+        "component": meta.component,
         "domain": meta.domain,
         "selection": meta.selection,
         "epoch": meta.epoch,
@@ -206,10 +226,13 @@ def _role(ckpt: Checkpoint) -> dict[str, Any]:
     }
 
 
-def _role_key(role: dict[str, Any]) -> tuple[str, str, int | None]:
-    """What a role is one of: a domain's best-of selection, or its checkpoint of one epoch."""
+def _role_key(role: dict[str, Any], last_stage: str) -> tuple[str, str, str, int | None]:
+    """What a role is one of: a stage's best-of selection for a domain, or one epoch of it.
+
+    Roles written before components were recorded are of the last stage.
+    """
     epoch = role["epoch"] if role["selection"] == "epoch" else None
-    return (role["domain"], role["selection"], epoch)
+    return (role.get("component", last_stage), role["domain"], role["selection"], epoch)
 
 
 def _record(pool_dir: Path, theta0: Checkpoint, written: list[_Written]) -> None:
@@ -217,15 +240,19 @@ def _record(pool_dir: Path, theta0: Checkpoint, written: list[_Written]) -> None
     manifest = read_manifest(pool_dir)
     manifest["architecture"] = theta0.architecture
     manifest["theta0_sha256"] = theta0.meta.theta0_sha256
+    last_stage = architecture_class(theta0.architecture).stages[-1]
     new_roles = {
-        _role_key(_role(ckpt)) for entry in written for ckpt in [entry.checkpoint, *entry.aliases]
+        _role_key(_role(ckpt), last_stage)
+        for entry in written
+        for ckpt in [entry.checkpoint, *entry.aliases]
     }
     new_paths = {entry.path.name for entry in written}
     entries = {}
     for entry in manifest["entries"]:
         if entry["path"] in new_paths:
             continue  # rewritten below
-        if any(_role_key(role) in new_roles for role in [entry, *entry.get("aliases", [])]):
+        roles = [entry, *entry.get("aliases", [])]
+        if any(_role_key(role, last_stage) in new_roles for role in roles):
             (pool_dir / entry["path"]).unlink(missing_ok=True)
             continue
         entries[entry["path"]] = entry

@@ -9,6 +9,10 @@ has its own Adam and a ReduceLROnPlateau stepped once per EPOCH on that stage's
 validation loss. After every epoch of the last stage the validation metrics decide
 which checkpoints the pool keeps: the best ADE, FDE, CR and MR (a strictly lower value
 replaces the kept one, so ties keep the earlier epoch) and every `interval`-th epoch.
+An earlier stage (the GameTheoretic forecaster) keeps its own checkpoints, component
+= that stage, as the paper's supplement does (forecaster: best ADE + every C-th epoch):
+the best ADE of its own prediction (`stage_prediction`, the neighbours' futures) and
+every `interval`-th epoch of that stage. They are merged stage by stage later.
 
 On the CPU a seed makes the whole run deterministic; CUDA kernels (cuDNN LSTMs) are not
 bitwise deterministic, so GPU runs give the same theta_0 but slightly different members.
@@ -37,6 +41,8 @@ from immp_core.pool import add_members, write_theta0
 
 # The selection rules of the pool, each keeping the epoch with the lowest value of a metric.
 BEST_SELECTIONS = {"best_ade": "ade", "best_fde": "fde", "best_cr": "cr", "best_mr": "mr"}
+# An earlier stage predicts something other than the plan (the paper: forecaster best ADE).
+EARLIER_STAGE_SELECTIONS = {"best_ade": "ade"}
 
 
 def initial_checkpoint(
@@ -164,7 +170,7 @@ def pretrain_on_samples(
     torch.manual_seed(seed)
     shuffler = np.random.default_rng([seed, 2])
     members: list[Checkpoint] = []
-    best: dict[str, tuple[float, Checkpoint]] = {}
+    best: dict[tuple[str, str], tuple[float, Checkpoint]] = {}
     for stage in model.stages:
         final = stage == model.stages[-1]
         optimizer, scheduler = _optimiser(model, stage, lr)
@@ -175,23 +181,23 @@ def pretrain_on_samples(
             train_loss = _train_epoch(model, stage, train, batch_size, shuffler, optimizer, target)
             val_loss = _mean_loss(model, stage, val, batch_size, target)
             scheduler.step(val_loss)
-            if not final:
-                bar.set_postfix(loss=f"{train_loss:.4f}", val_loss=f"{val_loss:.4f}")
-                continue
-            metrics = {
-                **evaluate(model, val, batch_size=batch_size, device=target),
-                "loss": val_loss,
-            }
+            if final:
+                metrics = evaluate(model, val, batch_size=batch_size, device=target)
+                selections = BEST_SELECTIONS
+            else:
+                metrics = {"ade": _stage_ade(model, stage, val, batch_size, target)}
+                selections = EARLIER_STAGE_SELECTIONS
+            metrics["loss"] = val_loss
             bar.set_postfix(loss=f"{train_loss:.4f}", val_ade=f"{metrics['ade']:.3f}")
-            for selection, key in BEST_SELECTIONS.items():
-                if selection not in best or metrics[key] < best[selection][0]:
-                    best[selection] = (
+            for selection, key in selections.items():
+                if (stage, selection) not in best or metrics[key] < best[stage, selection][0]:
+                    best[stage, selection] = (
                         metrics[key],
-                        _snapshot(model, theta0, domain, selection, epoch, metrics),
+                        _snapshot(model, stage, theta0, domain, selection, epoch, metrics),
                     )
             if epoch % interval == 0:
-                members.append(_snapshot(model, theta0, domain, "epoch", epoch, metrics))
-    kept = [best[selection][1] for selection in BEST_SELECTIONS]
+                members.append(_snapshot(model, stage, theta0, domain, "epoch", epoch, metrics))
+    kept = [ckpt for _, ckpt in best.values()]
     return [theta0_path, *add_members(out_dir, kept + members)]
 
 
@@ -260,8 +266,25 @@ def _mean_loss(
     return float(total) / len(samples)
 
 
+def _stage_ade(
+    model: Planner, stage: str, samples: SampleSet, batch_size: int, device: torch.device
+) -> float:
+    """Mean displacement of `stage`'s prediction over every valid predicted point."""
+    model.eval()
+    distance = torch.zeros((), device=device)
+    points = torch.zeros((), device=device)
+    with torch.no_grad():
+        for batch in iterate_batches(samples, batch_size):
+            prediction, target, mask = model.stage_prediction(batch.to(device), stage)
+            weight = mask.to(prediction.dtype)
+            distance += ((prediction - target).norm(dim=-1) * weight).sum()
+            points += weight.sum()
+    return float(distance / points.clamp_min(1.0))
+
+
 def _snapshot(
     model: Planner,
+    stage: str,
     theta0: Checkpoint,
     domain: str,
     selection: str,
@@ -269,7 +292,7 @@ def _snapshot(
     metrics: dict[str, float],
 ) -> Checkpoint:
     meta = CheckpointMeta(
-        component=model.stages[-1],
+        component=stage,
         domain=domain,
         selection=selection,
         epoch=epoch,

@@ -1,22 +1,33 @@
-"""The experiment runner: pool handling, and what each method trains and selects on."""
+"""The experiment runner: pool handling, what each method trains and selects on, and
+what it hands the merges."""
 
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+from immp_core.checkpoints import Checkpoint, CheckpointMeta
 from immp_core.commands import pretrain as pretrain_command
 from immp_core.data.domains import load_split
 from immp_core.errors import IncompatibleCheckpointsError
 from immp_core.experiment.budget import POOL_SEED, Budget
-from immp_core.experiment.runner import build_pool
+from immp_core.experiment.runner import build_pool, merge_pool
 from immp_core.experiment.training_baselines import generalization_samples
+from immp_core.merge.compatibility import member_labels
 from immp_core.models.registry import architectures
-from immp_core.pool import THETA0_FILE, write_theta0
+from immp_core.pool import (
+    MANIFEST_FILE,
+    THETA0_FILE,
+    load_pool,
+    read_manifest,
+    write_pool,
+    write_theta0,
+)
 from immp_core.pretrain import initial_checkpoint, source_train_samples
 
 
@@ -71,3 +82,59 @@ def test_pool_budget_is_four_times_the_first_tables_and_pretrain_defaults_follow
         budget.batch_size,
         POOL_SEED,
     )
+
+
+def _member(
+    theta0: Checkpoint, component: str, selection: str, epoch: int | None, seed: int
+) -> Checkpoint:
+    meta = CheckpointMeta(component, "crowdnav", selection, epoch, {}, theta0.meta.theta0_sha256)
+    # Distinct tensors per role: identical ones would be stored once.
+    generator = torch.Generator().manual_seed(seed)
+    state = {
+        k: v + 0.01 * torch.randn(v.shape, generator=generator) for k, v in theta0.state.items()
+    }
+    return Checkpoint(theta0.architecture, theta0.config, meta, state)
+
+
+@pytest.fixture
+def staged_pool(tmp_path: Path) -> Path:
+    theta0 = initial_checkpoint("gametheoretic", {"hidden": 8})
+    roles = [
+        (component, selection, epoch)
+        for component in ("forecaster", "planner")
+        for selection, epoch in (("best_ade", None), ("best_fde", None), ("epoch", 2))
+        if (component, selection) != ("forecaster", "best_fde")
+    ]
+    members = [_member(theta0, *role, seed=seed) for seed, role in enumerate(roles)]
+    write_pool(tmp_path, theta0, members)
+    return tmp_path
+
+
+@pytest.mark.parametrize(
+    ("forecaster_pool", "forecaster_members"),
+    # Table 3: (P) takes intermediate epochs of the planner only, (F,P) of both.
+    [("best_ade", ["best_ade"]), ("best_ade_epochs", ["best_ade", "epoch@2"])],
+)
+def test_forecaster_pool_is_table_3s_p_or_fp(staged_pool, forecaster_pool, forecaster_members):
+    budget = Budget(pool="all_metrics_epochs", forecaster_pool=forecaster_pool)
+    pool = merge_pool(staged_pool, ["crowdnav"], budget)
+    labels = member_labels(pool.members)
+    assert sorted(labels) == sorted(
+        ["crowdnav/best_ade", "crowdnav/best_fde", "crowdnav/epoch@2"]
+        + [f"crowdnav/forecaster/{m}" for m in forecaster_members]
+    )
+
+
+def test_pool_without_forecaster_checkpoints_is_refused(staged_pool: Path) -> None:
+    # A pool written before pre-merging kept forecaster checkpoints (no component field).
+    manifest = read_manifest(staged_pool)
+    manifest["entries"] = [e for e in manifest["entries"] if e["component"] != "forecaster"]
+    for entry in manifest["entries"]:
+        del entry["component"]
+    (staged_pool / MANIFEST_FILE).write_text(json.dumps(manifest))
+    with pytest.raises(IncompatibleCheckpointsError, match="no forecaster checkpoints"):
+        build_pool(
+            "gametheoretic", "thor", staged_pool, Budget(), torch.device("cpu"), {"hidden": 8}
+        )
+    # Still readable for a merge: its members plan, and carry their forecaster.
+    assert len(load_pool(staged_pool).members) == 3

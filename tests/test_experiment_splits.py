@@ -90,7 +90,7 @@ def test_no_method_reads_the_test_split_and_immp_learns_on_train(
     monkeypatch.setattr(runner, "run_merge", watched_merge)
     recorded: list[str] = []
     pool = load_pool(pool_dir)
-    best = load_pool(pool_dir, selections=["best_ade"]).members
+    best = load_pool(pool_dir, selections=["best_ade"]).last_stage_members()
     _run_seed(
         0,
         pool,
@@ -111,6 +111,6 @@ def test_no_method_reads_the_test_split_and_immp_learns_on_train(
 def test_zero_shot_source_ade_is_measured_on_target_val(pool_dir: Path) -> None:
     val = load_split("thor", "val")
     val = val.subset(np.arange(min(len(val), 64)))
-    best = load_pool(pool_dir, selections=["best_ade"]).members
+    best = load_pool(pool_dir, selections=["best_ade"]).last_stage_members()
     scores = zero_shot_val_ade(best, {"val": val, "test": SealedSplit()}, torch.device("cpu"))
     assert scores == {SOURCE: evaluate(best[0].build_model(), val)["ade"]}

@@ -96,6 +96,10 @@ def pool(theta0):
     ]
 
 
+def planner_history(result) -> list[dict]:
+    return [entry for entry in result.history if entry["stage"] == "planner"]
+
+
 def context(theta0, members, splits: Splits) -> MergeContext:
     train, val = splits
     return MergeContext(
@@ -138,8 +142,12 @@ def test_module_granularity_uses_the_papers_groups(theta0):
 def test_average_equals_the_mean_of_members(theta0, pool, splits: Splits):
     result = run_merge("average", theta0, pool, *splits, {"batch_size": 32})
     assert result.weights is None
+    # Planner tensors: the mean of the members. Forecaster tensors: the mean of the
+    # distinct forecasters they carry (two members carry theta_0's, counted once).
+    carried = [pool[0], pool[2]]
     for name, tensor in result.state.items():
-        expected = torch.stack([m.state[name] for m in pool]).mean(dim=0)
+        owners = carried if name.startswith("forecaster.") else pool
+        expected = torch.stack([m.state[name] for m in owners]).mean(dim=0)
         torch.testing.assert_close(tensor, expected, rtol=1e-5, atol=1e-6)
 
 
@@ -219,7 +227,7 @@ def test_learned_merge_gradients_match_a_naive_loop(theta0, pool, splits: Splits
     groups = parameter_groups(ctx.model, granularity)
     column = {group: j for j, group in enumerate(vectors.groups)}
     naive = {}
-    for name in groups:
+    for name in ctx.parameter_names:
         tensor = theta0.state[name].clone()
         for i, ckpt in enumerate(pool):
             tensor = tensor + naive_weights[i, column[groups[name]]] * (
@@ -263,7 +271,7 @@ def test_learned_merge_lowers_target_val_ade_and_prefers_the_useful_member(
     theta0, pool, splits: Splits
 ):
     result = run_merge("immp", theta0, pool, *splits, {"epochs": 6, "lr": 0.05, "batch_size": 32})
-    start = result.history[0]["val_ade"]
+    start = planner_history(result)[0]["val_ade"]
     best = result.lineage["selected"]["val_ade"]
     assert best < 0.95 * start
     weights = result.weights
@@ -272,9 +280,20 @@ def test_learned_merge_lowers_target_val_ade_and_prefers_the_useful_member(
         "ethucy-wo-hotel/epoch@5",
         "crowdnav/best_ade",
     }
-    assert set(weights["crowdnav/best_ade"]) == {"ego", "surr", "inter", "else"}
-    useful = np.mean(list(weights["ethucy-wo-eth/best_ade"].values()))
-    noise = np.mean(list(weights["crowdnav/best_ade"].values()))
+    # A pool of planner checkpoints only: the forecasters they carry merge as the
+    # forecaster stage, in their own columns.
+    assert set(weights["crowdnav/best_ade"]) == {
+        "ego",
+        "surr",
+        "inter",
+        "else",
+        "forecaster/surr",
+        "forecaster/inter",
+        "forecaster/else",
+    }
+    planner_groups = ("ego", "surr", "inter", "else")
+    useful = np.mean([weights["ethucy-wo-eth/best_ade"][g] for g in planner_groups])
+    noise = np.mean([weights["crowdnav/best_ade"][g] for g in planner_groups])
     assert useful > 1 / 3 > noise
     # The returned state is the merge the lineage describes: its val plan ADE is `best`.
     model = theta0.build_model()
@@ -339,12 +358,12 @@ def test_task_arithmetic_grid_runs_from_one_past_one_over_pool_to_zero(
     theta0, pool, splits: Splits
 ):
     result = run_merge("task_arithmetic", theta0, pool, *splits, {"grid_size": 4})
-    scales = [entry["lambda"] for entry in result.history]
+    scales = [entry["lambda"] for entry in planner_history(result)]
     assert scales[0] == 1.0 and math.isclose(scales[-2], 1 / (8 * len(pool)))
     assert scales[-1] == 0.0 and scales == sorted(scales, reverse=True)
     chosen = result.lineage["selected"]
     assert chosen["lambda"] in scales
-    assert chosen["val_ade"] == min(entry["val_ade"] for entry in result.history)
+    assert chosen["val_ade"] == min(entry["val_ade"] for entry in planner_history(result))
 
 
 @pytest.mark.parametrize("method", ["task_arithmetic", "ties"])
@@ -361,7 +380,7 @@ def test_closed_form_merges_choose_theta0_when_every_task_vector_hurts(
 
 def test_ties_default_grid_halves_from_four_to_an_eighth_then_zero(theta0, pool, splits):
     result = run_merge("ties", theta0, pool, *splits)
-    assert [entry["lambda"] for entry in result.history] == [4, 2, 1, 0.5, 0.25, 0.125, 0]
+    assert [entry["lambda"] for entry in planner_history(result)] == [4, 2, 1, 0.5, 0.25, 0.125, 0]
 
 
 def test_registry_declares_methods_and_checks_parameters(theta0, pool, splits: Splits):
@@ -392,7 +411,7 @@ def test_ensembles_average_plans_or_pick_the_best_validation_member(pool, splits
     assert wta.lineage["selected"] == member_labels(pool)[int(np.argmin(ades))]
 
 
-def test_cli_writes_a_merged_model_with_lineage(theta0, pool, tmp_path: Path):
+def test_cli_writes_a_merged_model_with_lineage(theta0, pool, tmp_path: Path, capsys):
     write_pool(tmp_path / "pool", theta0, pool)
     out = tmp_path / "merged.safetensors"
     code = main(
@@ -416,6 +435,7 @@ def test_cli_writes_a_merged_model_with_lineage(theta0, pool, tmp_path: Path):
         ]
     )
     assert code == 0
+    assert "(forecaster 2 carried, planner 3)" in capsys.readouterr().out
     merged = load_checkpoint(out)
     assert merged.meta.selection == "merged" and merged.meta.domain == "thor"
     lineage = merged.meta.lineage
@@ -426,6 +446,6 @@ def test_cli_writes_a_merged_model_with_lineage(theta0, pool, tmp_path: Path):
 
 def test_immp_learns_at_the_backbones_rate_unless_told(theta0, pool, splits: Splits):
     default = run_merge("immp", theta0, pool, *splits, {"epochs": 1, "batch_size": 32})
-    assert default.history[0]["lr"] == theta0.build_model().merge_lr
+    assert planner_history(default)[0]["lr"] == theta0.build_model().merge_lr
     told = run_merge("immp", theta0, pool, *splits, {"epochs": 1, "lr": 0.02, "batch_size": 32})
-    assert told.history[0]["lr"] == 0.02
+    assert planner_history(told)[0]["lr"] == 0.02

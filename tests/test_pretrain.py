@@ -7,11 +7,13 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import torch
 
 from immp_core.checkpoints import load_checkpoint, state_sha256
 from immp_core.cli import main
+from immp_core.data.batch import collate
 from immp_core.data.domains import load_split
 from immp_core.errors import IncompatibleCheckpointsError, InvalidParameterError, UnknownNameError
 from immp_core.evaluate import evaluate
@@ -57,12 +59,14 @@ def pools(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     return {name: root / name for name in ("thor", "zara1", "thor_again")}
 
 
-def roles(pool_dir: Path) -> dict[tuple[str, int | None], dict[str, Any]]:
-    """(selection, epoch) of every member role in the manifest, aliases included -> entry."""
+def roles(
+    pool_dir: Path, component: str = "planner"
+) -> dict[tuple[str, int | None], dict[str, Any]]:
+    """(selection, epoch) of every `component` role in the manifest, aliases included -> entry."""
     found = {}
     for entry in read_manifest(pool_dir)["entries"]:
         for role in [entry, *entry["aliases"]]:
-            if role["selection"] != "init":
+            if role["selection"] != "init" and role["component"] == component:
                 found[(role["selection"], role["epoch"])] = {**entry, "role": role}
     return found
 
@@ -72,6 +76,10 @@ def test_pool_holds_every_selection_once_per_distinct_state(pools: dict[str, Pat
     by_role = roles(pools["thor"])
     assert sorted(s for s, _ in by_role) == sorted(s.split("-")[0] for s in EXPECTED)
     assert sorted(e for s, e in by_role if s == "epoch") == [2, 4]
+    # The forecaster stage (2 epochs, interval 2) keeps its own best ADE and epoch 2.
+    forecaster_roles = roles(pools["thor"], "forecaster")
+    assert sorted(s for s, _ in forecaster_roles) == ["best_ade", "epoch"]
+    assert ("epoch", 2) in forecaster_roles
     paths = [entry["path"] for entry in manifest["entries"]]
     assert sorted(p.name for p in pools["thor"].glob("*.safetensors")) == sorted(paths)
     states = [entry["state_sha256"] for entry in manifest["entries"]]
@@ -86,6 +94,7 @@ def test_pool_holds_every_selection_once_per_distinct_state(pools: dict[str, Pat
             == hashlib.sha256((pools["thor"] / entry["path"]).read_bytes()).hexdigest()
         )
         assert ckpt.meta.selection == entry["selection"] and ckpt.meta.epoch == entry["epoch"]
+        assert ckpt.meta.component == entry["component"]
     assert len(load_pool(pools["thor"]).members) == len(paths) - 1
 
 
@@ -104,7 +113,7 @@ def test_best_selections_hold_the_best_recorded_values(pools: dict[str, Path]) -
         # A kept epoch that is also an interval epoch is the same file.
         if ("epoch", best["role"]["epoch"]) in by_role:
             assert by_role[("epoch", best["role"]["epoch"])]["path"] == best["path"]
-        (member,) = load_pool(pools["thor"], selections=[selection]).members
+        (member,) = load_pool(pools["thor"], selections=[selection]).last_stage_members()
         assert state_sha256(member.state) == best["state_sha256"]
 
 
@@ -120,13 +129,39 @@ def test_forecaster_trains_first_then_stays_frozen(pools: dict[str, Path]) -> No
     forecaster = [k for k in pool.theta0.state if k.startswith("forecaster.")]
     planner = [k for k in pool.theta0.state if k not in forecaster]
     assert forecaster and planner
-    first, *rest = pool.members
+    first, *rest = pool.last_stage_members()
     assert not all(torch.equal(first.state[k], pool.theta0.state[k]) for k in forecaster)
     for member in rest:
         assert all(torch.equal(member.state[k], first.state[k]) for k in forecaster)
     by_role = roles(pools["thor"])
     epochs = {e: load_checkpoint(pools["thor"] / by_role[("epoch", e)]["path"]) for e in (2, 4)}
     assert not all(torch.equal(epochs[2].state[k], epochs[4].state[k]) for k in planner)
+    # Forecaster checkpoints are taken before the planner trains: planner tensors at
+    # theta_0, and the last forecaster epoch is the forecaster every planner carries.
+    assert pool.earlier_stage_members()
+    for member in pool.earlier_stage_members():
+        assert member.meta.component == "forecaster"
+        assert all(torch.equal(member.state[k], pool.theta0.state[k]) for k in planner)
+    last = roles(pools["thor"], "forecaster")[("epoch", 2)]
+    last_forecaster = load_checkpoint(pools["thor"] / last["path"])
+    assert all(torch.equal(last_forecaster.state[k], first.state[k]) for k in forecaster)
+
+
+def test_forecaster_best_ade_is_its_forecast_ade_on_val(pools: dict[str, Path]) -> None:
+    forecaster_roles = roles(pools["thor"], "forecaster")
+    (best_entry,) = [e for (s, _), e in forecaster_roles.items() if s == "best_ade"]
+    best_ade = best_entry["role"]["metrics"]["ade"]
+    assert all(best_ade <= e["role"]["metrics"]["ade"] for e in forecaster_roles.values())
+    # The recorded ADE is the mean distance of the forecast over the neighbours' valid
+    # future points, recomputed here from the stored forecaster in one batch.
+    model = load_checkpoint(pools["thor"] / best_entry["path"]).build_model().eval()
+    val = load_split("thor", "val")
+    batch = collate(val, np.arange(len(val)))
+    with torch.no_grad():
+        forecast = model.forecast(batch)
+    mask = batch.neighbor_future_mask
+    expected = float((forecast - batch.neighbor_future).norm(dim=-1)[mask].mean())
+    assert best_ade == pytest.approx(expected, rel=1e-4)
 
 
 def test_theta0_is_byte_identical_across_domains_and_pools_merge(pools: dict[str, Path]) -> None:
@@ -135,7 +170,8 @@ def test_theta0_is_byte_identical_across_domains_and_pools_merge(pools: dict[str
     add_members(pools["zara1"], load_pool(pools["thor"]).members)
     both = load_pool(pools["zara1"])
     assert sorted({m.meta.domain for m in both.members}) == ["thor", "zara1"]
-    assert len(load_pool(pools["zara1"], domains=["thor"], selections=["best_ade"]).members) == 1
+    thor_best = load_pool(pools["zara1"], domains=["thor"], selections=["best_ade"])
+    assert sorted(m.meta.component for m in thor_best.members) == ["forecaster", "planner"]
 
 
 def test_same_seed_same_files_on_cpu(pools: dict[str, Path]) -> None:

@@ -9,7 +9,12 @@ import time
 from pathlib import Path
 
 from immp_core.data.domains import load_split
-from immp_core.experiment.budget import GRANULARITIES, POOL_COMPOSITIONS, Budget
+from immp_core.experiment.budget import (
+    FORECASTER_POOLS,
+    GRANULARITIES,
+    POOL_COMPOSITIONS,
+    Budget,
+)
 from immp_core.experiment.plots import (
     plot_sample_plans,
     plot_source_ranking,
@@ -18,6 +23,7 @@ from immp_core.experiment.plots import (
 from immp_core.experiment.report import source_rankings, write_reports
 from immp_core.experiment.runner import run_experiment
 from immp_core.losses import IMITATION_LOSSES
+from immp_core.models.registry import architecture_class
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -38,6 +44,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         choices=POOL_COMPOSITIONS,
         default=Budget.pool,
         help="pool composition the merges use (ablation)",
+    )
+    parser.add_argument(
+        "--forecaster-pool",
+        choices=FORECASTER_POOLS,
+        default=Budget.forecaster_pool,
+        help="GameTheoretic forecaster checkpoints the merges use (Table 3 ablation): "
+        "best_ade is (P), best_ade_epochs is (F,P)",
     )
     defaults = Budget()
     for name in (
@@ -81,6 +94,7 @@ def experiment(args: argparse.Namespace) -> int:
         merge_lr=args.merge_lr,
         finetune_lr=args.finetune_lr,
         pool=args.pool,
+        forecaster_pool=args.forecaster_pool,
     )
     if args.seeds < 1:
         print("immp: error: --seeds must be at least 1", file=sys.stderr)
@@ -102,7 +116,10 @@ def experiment(args: argparse.Namespace) -> int:
     title = f"{args.target} / {args.arch}"
     if immp_runs and immp_runs[0].weights:
         plot_weight_heatmap(
-            immp_runs[0].weights, args.out / "weights.png", f"IMMP merge weights, {title} (seed 0)"
+            immp_runs[0].weights,
+            args.out / "weights.png",
+            f"IMMP merge weights, {title} (seed 0)",
+            last_stage=architecture_class(args.arch).stages[-1],
         )
     immp_rankings = [r for r in source_rankings(result) if r["method"] == "immp"]
     if immp_rankings and immp_rankings[0]["val_ade"]:

@@ -112,9 +112,14 @@ def run(args: argparse.Namespace) -> int:
     merged = Checkpoint(pool.theta0.architecture, pool.theta0.config, meta, result.state)
     sha256 = save_checkpoint(args.out, merged)
     shown = ", ".join(f"{k}={v:.4g}" for k, v in metrics.items())
+    # Stage by stage: a stage without its own checkpoints merges those its later ones carry.
+    stages = ", ".join(
+        f"{stage['stage']} {len(stage['members'])}{' carried' if stage['carried'] else ''}"
+        for stage in result.lineage["stages"]
+    )
     print(
-        f"{args.out}: {args.method} of {len(pool.members)} checkpoints, sha256 {sha256}; "
-        f"target val {shown}"
+        f"{args.out}: {args.method} of {len(pool.members)} checkpoints ({stages}), "
+        f"sha256 {sha256}; target val {shown}"
     )
     return 0
 

@@ -33,7 +33,7 @@ def pool_table(args: argparse.Namespace) -> int:
     seen: set[tuple[str, str]] = set()
     for pool_dir in args.pools:
         pool = load_pool(pool_dir, selections=["best_ade"])
-        for ckpt in tqdm(pool.members, desc=str(pool_dir), leave=False):
+        for ckpt in tqdm(pool.last_stage_members(), desc=str(pool_dir), leave=False):
             key = (ckpt.architecture, ckpt.meta.domain)
             if key in seen:
                 continue

@@ -10,6 +10,11 @@ from immp_core.models.registry import architecture_class
 # The pool is built once per target under this seed: theta_0 and each source's subset.
 POOL_SEED = 0
 POOL_COMPOSITIONS = ("best_ade", "all_metrics", "all_metrics_epochs")
+# Checkpoints of an earlier stage (GameTheoretic forecaster) the merges use, the paper's
+# Table 3: "best_ade" is (P), intermediate epochs of the planner only (the forecaster
+# contributes its best-ADE checkpoint per source); "best_ade_epochs" is (F,P), the
+# forecaster's intermediate epochs too (its suppl.: forecaster best ADE + every C-th).
+FORECASTER_POOLS = ("best_ade", "best_ade_epochs")
 GRANULARITIES = ("model", "module", "parameter")
 
 
@@ -36,6 +41,7 @@ class Budget:
     patience: int = 6
     batch_size: int = 128
     pool: str = "all_metrics_epochs"  # which checkpoints of the pool the merges use
+    forecaster_pool: str = "best_ade_epochs"  # which forecaster checkpoints (GameTheoretic)
 
     def merge_params(self, method: str, architecture: str) -> dict[str, Any]:
         """The parameters `method` merges with at this budget for `architecture`.
@@ -77,3 +83,7 @@ class Budget:
         if self.pool == "all_metrics":
             return ("best_ade", "best_fde", "best_cr", "best_mr")
         return None
+
+    def forecaster_selections(self) -> tuple[str, ...]:
+        """The selections of earlier-stage (forecaster) checkpoints the merges use."""
+        return ("best_ade",) if self.forecaster_pool == "best_ade" else ("best_ade", "epoch")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
@@ -14,33 +13,46 @@ import numpy as np
 
 from immp_core.data.plots import plot_scenes
 from immp_core.data.samples import SampleSet
+from immp_core.merge.stages import weight_tables
 
 
-def plot_weight_heatmap(weights: dict[str, dict[str, float]], out: Path, title: str) -> None:
-    """Two panels: every checkpoint x group, and the sum per source domain x group."""
-    members = list(weights)
-    groups = list(next(iter(weights.values())))
-    grid = np.array([[weights[m][g] for g in groups] for m in members])
-    per_source: dict[str, np.ndarray] = defaultdict(lambda: np.zeros(len(groups)))
-    for member, row in zip(members, grid, strict=True):
-        per_source[member.split(":")[0].split("/")[0]] += row
-    sources = list(per_source)
-    summed = np.array([per_source[s] for s in sources])
-    height = max(3.0, 0.28 * len(members) + 1.5)
-    fig, axes = plt.subplots(1, 2, figsize=(12, height), gridspec_kw={"width_ratios": [1, 1]})
-    for ax, data, labels, name in (
-        (axes[0], grid, members, "per checkpoint"),
-        (axes[1], summed, sources, "summed per source"),
-    ):
-        bound = float(np.abs(data).max()) or 1.0
-        image = ax.imshow(data, cmap="RdBu_r", vmin=-bound, vmax=bound, aspect="auto")
-        ax.set_xticks(range(len(groups)), groups)
-        ax.set_yticks(range(len(labels)), labels, fontsize=7 if len(labels) > 12 else 9)
-        ax.set_title(f"merge weight w, {name}")
-        for (i, j), value in np.ndenumerate(data):
-            if data.shape[0] <= 16:
-                ax.text(j, i, f"{value:.2f}", ha="center", va="center", fontsize=7)
-        fig.colorbar(image, ax=ax, shrink=0.8)
+def plot_weight_heatmap(
+    weights: dict[str, dict[str, float]], out: Path, title: str, last_stage: str = "planner"
+) -> None:
+    """Per merged stage (one row of panels each, e.g. forecaster then planner): every
+    checkpoint x group, and the sum per source domain x group."""
+    tables = weight_tables(weights, last_stage)
+    heights = [max(2.5, 0.28 * len(table) + 1.2) for table in tables.values()]
+    fig, axes = plt.subplots(
+        len(tables),
+        2,
+        figsize=(12, sum(heights) + 0.5),
+        gridspec_kw={"width_ratios": [1, 1], "height_ratios": heights},
+        squeeze=False,
+    )
+    for row_axes, (stage, table) in zip(axes, tables.items(), strict=True):
+        members = list(table)
+        groups = list(next(iter(table.values())))
+        grid = np.array([[table[m][g] for g in groups] for m in members])
+        per_source: dict[str, np.ndarray] = {}
+        for member, values in zip(members, grid, strict=True):
+            source = member.split(":")[0].split("/")[0]
+            per_source[source] = per_source.get(source, np.zeros(len(groups))) + values
+        sources = list(per_source)
+        summed = np.array([per_source[s] for s in sources])
+        for ax, data, labels, name in (
+            (row_axes[0], grid, members, "per checkpoint"),
+            (row_axes[1], summed, sources, "summed per source"),
+        ):
+            bound = float(np.abs(data).max()) or 1.0
+            image = ax.imshow(data, cmap="RdBu_r", vmin=-bound, vmax=bound, aspect="auto")
+            ax.set_xticks(range(len(groups)), groups)
+            ax.set_yticks(range(len(labels)), labels, fontsize=7 if len(labels) > 12 else 9)
+            ax.set_title(f"{stage} merge weight w, {name}")
+            for (i, j), value in np.ndenumerate(data):
+                if data.shape[0] <= 16:
+                    ax.text(j, i, f"{value:.2f}", ha="center", va="center", fontsize=7)
+            fig.colorbar(image, ax=ax, shrink=0.8)
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(out, dpi=110)

@@ -134,7 +134,13 @@ def write_reports(
         f"# {result.target} / {result.architecture}: target test split",
         "",
         f"Seeds {result.seeds}; sources {', '.join(result.sources)}; "
-        f"pool of {len(result.pool_members)} checkpoints ({result.budget.pool}).",
+        f"pool of {len(result.pool_members)} checkpoints ({result.budget.pool}"
+        + (
+            f", forecaster {result.budget.forecaster_pool}"
+            if any("/forecaster/" in label for label in result.pool_members)
+            else ""
+        )
+        + ").",
         "",
         "| Method | ADE ↓ | Col. Rate ↓ | FDE ↓ | Miss Rate ↓ | Jerk ↓ | Cost | s/seed |",
         "|---|---|---|---|---|---|---|---|",

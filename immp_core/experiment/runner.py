@@ -20,13 +20,16 @@ from immp_core.baselines.constant_velocity import constant_velocity_plan
 from immp_core.data.batch import iterate_batches
 from immp_core.data.domains import load_domain, sources_for
 from immp_core.device import resolve_device
+from immp_core.errors import IncompatibleCheckpointsError
 from immp_core.evaluate import PlanFunction, evaluate
 from immp_core.experiment import training_baselines
 from immp_core.experiment.budget import POOL_SEED, Budget
 from immp_core.experiment.ranking import zero_shot_val_ade
 from immp_core.merge import run_merge
+from immp_core.merge.compatibility import member_labels
 from immp_core.merge.ensemble import ensemble_avg, ensemble_wta
 from immp_core.models.base import Planner
+from immp_core.models.registry import architecture_class
 from immp_core.pool import Pool, load_pool, read_manifest, write_theta0
 from immp_core.pretrain import initial_checkpoint, pretrain_domain
 
@@ -90,7 +93,19 @@ def build_pool(
     """
     start = time.perf_counter()
     write_theta0(pool_dir, initial_checkpoint(architecture, config, seed=POOL_SEED))
-    held = {entry["domain"] for entry in read_manifest(pool_dir)["entries"]}
+    entries = read_manifest(pool_dir)["entries"]
+    held = {entry["domain"] for entry in entries}
+    stages = architecture_class(architecture).stages
+    for source in sorted(held & set(sources_for(target))):
+        # Before pre-merging kept forecaster checkpoints, a pool held planner ones only
+        # (and its manifest named no components).
+        components = {e.get("component", stages[-1]) for e in entries if e["domain"] == source}
+        missing = [stage for stage in stages if stage not in components]
+        if missing:
+            raise IncompatibleCheckpointsError(
+                f"pool {pool_dir} holds no {'/'.join(missing)} checkpoints of '{source}' "
+                "(made before pre-merging kept them): rebuild it in a new --pool-dir"
+            )
     for source in sources_for(target):
         if source in held:
             continue
@@ -107,6 +122,16 @@ def build_pool(
             device=device,
         )
     return time.perf_counter() - start
+
+
+def merge_pool(pool_dir: Path, sources: Sequence[str], budget: Budget) -> Pool:
+    """The members the merges use: the budget's planner selections and forecaster ones."""
+    planners = load_pool(pool_dir, domains=sources, selections=budget.pool_selections())
+    forecasters = load_pool(pool_dir, domains=sources, selections=budget.forecaster_selections())
+    # Merged stage by stage (merge/stages.py): each stage over its own checkpoints.
+    return Pool(
+        planners.theta0, planners.last_stage_members() + forecasters.earlier_stage_members()
+    )
 
 
 def run_experiment(
@@ -127,14 +152,16 @@ def run_experiment(
     pool_seconds = build_pool(architecture, target, pool_dir, budget, target_device, config)
     splits = load_domain(target)
     sources = sources_for(target)
-    pool = load_pool(pool_dir, domains=sources, selections=budget.pool_selections())
-    per_source_best = load_pool(pool_dir, domains=sources, selections=["best_ade"]).members
+    pool = merge_pool(pool_dir, sources, budget)
+    per_source_best = load_pool(
+        pool_dir, domains=sources, selections=["best_ade"]
+    ).last_stage_members()
     result = ExperimentResult(
         target,
         architecture,
         list(seeds),
         sources,
-        [f"{m.meta.domain}:{m.meta.selection}:{m.meta.epoch}" for m in pool.members],
+        member_labels(pool.members),
         budget,
         pool_seconds=pool_seconds,
         config=dict(pool.theta0.config),

@@ -55,7 +55,7 @@ def _trained_from_theta0(
             device=device,
             progress=True,
         )
-        best = load_pool(pool_dir, selections=["best_ade"]).members[0]
+        best = load_pool(pool_dir, selections=["best_ade"]).last_stage_members()[0]
     return best.build_model()
 
 

@@ -2,8 +2,10 @@
 
 Averaging, task arithmetic and TIES are configurations of this one class: each brings
 its `combine` (a rule mapping the (P, N) block of all task vectors to one (N,) vector)
-and its lambda candidates. Every candidate is scored by the planner's own L_total on the
-target validation split and the lowest wins; with a single candidate nothing is chosen.
+and its lambda candidates. Every candidate is scored on the target validation split (the
+plan's ADE; an earlier stage such as the forecaster by its own loss) and the lowest
+wins; with a single candidate nothing is chosen. Stage-wise backbones run this once per
+stage, each over that stage's own checkpoints.
 """
 
 from __future__ import annotations
@@ -47,18 +49,18 @@ class ClosedFormMerge(MergeMethod):
         best: tuple[float, float] | None = None
         for scale in candidates:
             context.progress.check()
-            val_ade = context.val_ade(vectors.assemble({"model": scale * combined}))
-            history.append({"phase": "select", "lambda": scale, "val_ade": val_ade})
-            if best is None or val_ade < best[0]:
-                best = (val_ade, scale)
+            score = context.val_score(vectors.assemble({"model": scale * combined}))
+            history.append({"phase": "select", "lambda": scale, context.criterion: score})
+            if best is None or score < best[0]:
+                best = (score, scale)
             context.progress.advance()
         assert best is not None  # every method offers at least one candidate
-        best_ade, best_scale = best
+        best_score, best_scale = best
         return MethodOutput(
             parameters=vectors.assemble({"model": best_scale * combined}),
             weights=None,
             history=history,
-            selected={"lambda": best_scale, "val_ade": best_ade},
+            selected={"lambda": best_scale, context.criterion: best_score},
         )
 
 

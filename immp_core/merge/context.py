@@ -14,7 +14,7 @@ from torch.func import functional_call
 from immp_core.checkpoints import Checkpoint
 from immp_core.data.batch import Batch, iterate_batches
 from immp_core.data.samples import SampleSet
-from immp_core.errors import OperationCancelledError
+from immp_core.errors import InvalidParameterError, OperationCancelledError
 from immp_core.merge.task_vectors import TaskVectors, parameter_groups
 from immp_core.merge.validation import mean_plan_ade
 from immp_core.models.base import Planner
@@ -31,6 +31,13 @@ class Progress:
         self.should_stop = should_stop
         self.total = 1
         self.done = 0
+        # The share of the whole merge the current stage covers, and where it starts.
+        self.offset, self.share = 0.0, 1.0
+
+    def begin_stage(self, index: int, count: int) -> None:
+        """Report the next plan()'s units as stage `index` of `count` equal shares."""
+        self.offset, self.share = index / count, 1.0 / count
+        self.total, self.done = 1, 0
 
     def plan(self, total: int) -> None:
         self.total, self.done = max(1, total), 0
@@ -42,7 +49,8 @@ class Progress:
     def advance(self, loss: torch.Tensor | float | None = None, units: int = 1) -> None:
         self.done = min(self.total, self.done + units)
         if self.callback is not None:
-            self.callback(self.done / self.total, None if loss is None else float(loss))
+            fraction = self.offset + self.share * self.done / self.total
+            self.callback(fraction, None if loss is None else float(loss))
 
     def skip_to(self, done: int) -> None:
         """Count work that will not run (epochs saved by early stopping) as done."""
@@ -79,7 +87,13 @@ class MethodOutput:
 
 @dataclass
 class MergeContext:
-    """The inputs of one merge; `model` holds theta_0 and is only ever called functionally."""
+    """The inputs of one stage's merge; `model` holds theta_0 and is only called functionally.
+
+    The stage (default: the last, whose loss is L_total) merges its own parameters
+    (`stage_parameters`) from `members` and trains on its own loss; every other
+    parameter is fixed: an earlier stage's at its merged value (`earlier`), a later
+    stage's at theta_0 (an earlier stage's loss never reads it).
+    """
 
     theta0: Checkpoint
     members: list[Checkpoint]
@@ -92,31 +106,42 @@ class MergeContext:
     batch_size: int
     max_neighbors: int | None
     seed: int
+    stage: str = ""
+    earlier: Mapping[str, torch.Tensor] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        self.stage = self.stage or self.model.stages[-1]
         self._loss_module = _StageLoss(self.model)
+        self.parameter_names = self.model.stage_parameters(self.stage)
+        merged_here = set(self.parameter_names)
         parameter_names = {name for name, _ in self.model.named_parameters()}
         # Buffers (if a backbone has any) are not merged: they stay theta_0's.
-        self.buffers = {
-            name: tensor.to(self.device)
+        self.fixed = {
+            name: self.earlier.get(name, tensor).to(self.device)
             for name, tensor in self.theta0.state.items()
-            if name not in parameter_names
+            if name not in merged_here
         }
+        self.buffers = {name: t for name, t in self.fixed.items() if name not in parameter_names}
 
     @property
     def pool_size(self) -> int:
         return len(self.members)
 
     @property
-    def stage(self) -> str:
-        """The stage whose loss is L_total, the objective learned methods train on."""
-        return self.model.stages[-1]
+    def is_last_stage(self) -> bool:
+        return self.stage == self.model.stages[-1]
+
+    @property
+    def criterion(self) -> str:
+        """What `val_score` measures: the plan's ADE, or an earlier stage's own loss."""
+        return "val_ade" if self.is_last_stage else "val_loss"
 
     def task_vectors(self, granularity: str) -> TaskVectors:
+        groups = parameter_groups(self.model, granularity)
         return TaskVectors(
             self.theta0.state,
             [member.state for member in self.members],
-            parameter_groups(self.model, granularity),
+            {name: groups[name] for name in self.parameter_names},
             self.device,
         )
 
@@ -135,31 +160,45 @@ class MergeContext:
         return -(-len(self.train) // self.batch_size)
 
     def loss_with(self, parameters: Mapping[str, torch.Tensor], batch: Batch) -> torch.Tensor:
-        """L_total of the model whose parameters are `parameters` (differentiable through them)."""
-        tensors = {f"planner.{name}": t for name, t in parameters.items()}
-        tensors.update({f"planner.{name}": t for name, t in self.buffers.items()})
+        """The stage's loss with its parameters at `parameters` (differentiable through them)."""
+        tensors = {f"planner.{name}": t for name, t in self.fixed.items()}
+        tensors.update({f"planner.{name}": t for name, t in parameters.items()})
         return functional_call(self._loss_module, tensors, (batch, self.stage))
 
     def plan_with(self, parameters: Mapping[str, torch.Tensor], batch: Batch) -> torch.Tensor:
-        """The plan of the model whose parameters are `parameters`."""
-        tensors = {**parameters, **self.buffers}
+        """The plan of the model whose stage parameters are `parameters`."""
+        tensors = {**self.fixed, **parameters}
         return functional_call(self.model, tensors, (batch,))
 
-    def val_ade(self, parameters: Mapping[str, torch.Tensor]) -> float:
-        """Mean plan ADE over the target validation split with these parameters."""
+    def val_score(self, parameters: Mapping[str, torch.Tensor]) -> float:
+        """The selection criterion on the target validation split (lower is better).
+
+        The last stage is scored by what `/plan` serves, the plan's ADE; an earlier stage
+        (the forecaster) by its own loss, since its plan is not merged yet.
+        """
         self.model.eval()
-        return mean_plan_ade(
-            lambda batch: self.plan_with(parameters, batch),
-            self.val,
-            batch_size=self.batch_size,
-            max_neighbors=self.max_neighbors,
-            device=self.device,
-        )
+        if self.is_last_stage:
+            return mean_plan_ade(
+                lambda batch: self.plan_with(parameters, batch),
+                self.val,
+                batch_size=self.batch_size,
+                max_neighbors=self.max_neighbors,
+                device=self.device,
+            )
+        if len(self.val) == 0:
+            raise InvalidParameterError("the target validation split has no samples to select with")
+        total = torch.zeros((), device=self.device)
+        with torch.no_grad():
+            for batch in iterate_batches(
+                self.val, self.batch_size, max_neighbors=self.max_neighbors
+            ):
+                total += self.loss_with(parameters, batch.to(self.device)) * len(batch)
+        return float(total) / len(self.val)
 
     def full_state(self, parameters: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """A complete state dict on the CPU, in theta_0's key order and dtypes."""
         state = {}
         for name, reference in self.theta0.state.items():
-            tensor = parameters[name] if name in parameters else self.buffers[name]
+            tensor = parameters[name] if name in parameters else self.fixed[name]
             state[name] = tensor.detach().to("cpu", reference.dtype).clone().contiguous()
         return state

@@ -2,13 +2,14 @@
 
 theta_g = theta_0,g + sum_i w[i, g] tau_i,g with w initialised to 1 / |P|, no clamp and
 no global lambda (as the reference code). w trains with Adam on the target train split
-using the planner's L_total (the loss of its last stage), evaluated by
-`torch.func.functional_call` on tensors rebuilt every step with one matrix product per
-group. The learning rate halves on a validation plateau (stepped once per epoch on the
-validation plan ADE, not per batch); training stops early when validation stops
-improving, and the best-on-validation weights are kept (epoch 0, the uniform merge,
-included).
-Optionally the merged planner is then fine-tuned as an ordinary model.
+using the loss of the stage being merged (stage by stage, `merge/stages.py`: a
+GameTheoretic forecaster on its own loss, then the planner on L_total; one stage for
+DIPP), evaluated by `torch.func.functional_call` on tensors rebuilt every step with one
+matrix product per group. The learning rate halves on a validation plateau (stepped
+once per epoch on the validation plan ADE, an earlier stage's own validation loss, not
+per batch); training stops early when validation stops improving, and the
+best-on-validation weights are kept (epoch 0, the uniform merge, included).
+Optionally the merged planner is then fine-tuned as an ordinary model (last stage).
 """
 
 from __future__ import annotations
@@ -63,7 +64,8 @@ class LearnedMerge(MergeMethod):
     )
 
     def run(self, context: MergeContext, params: dict[str, Any]) -> MethodOutput:
-        if len(context.train) == 0 and params["epochs"] + params["finetune_epochs"] > 0:
+        finetune_epochs = params["finetune_epochs"] if context.is_last_stage else 0
+        if len(context.train) == 0 and params["epochs"] + finetune_epochs > 0:
             raise InvalidParameterError("the target train split has no samples to learn from")
         vectors = context.task_vectors(params["granularity"])
         pool_size = context.pool_size
@@ -79,16 +81,17 @@ class LearnedMerge(MergeMethod):
             optimizer, factor=PLATEAU_FACTOR, patience=PLATEAU_PATIENCE
         )
         steps = context.steps_per_epoch()
-        context.progress.plan((params["epochs"] + params["finetune_epochs"]) * steps)
+        context.progress.plan((params["epochs"] + finetune_epochs) * steps)
 
-        best_ade = context.val_ade(vectors.merge(weights.detach()))
+        criterion = context.criterion
+        best_score = context.val_score(vectors.merge(weights.detach()))
         best_weights, best_epoch, stale = weights.detach().clone(), 0, 0
         history: list[dict[str, Any]] = [
             {
                 "phase": "merge",
                 "epoch": 0,
                 "train_loss": None,
-                "val_ade": best_ade,
+                criterion: best_score,
                 "lr": lr,
             }
         ]
@@ -105,19 +108,19 @@ class LearnedMerge(MergeMethod):
                 total += loss.detach() * len(batch)
                 count += len(batch)
                 context.progress.advance(loss.detach())
-            current = context.val_ade(vectors.merge(weights.detach()))
+            current = context.val_score(vectors.merge(weights.detach()))
             scheduler.step(current)
             history.append(
                 {
                     "phase": "merge",
                     "epoch": epoch,
                     "train_loss": float(total) / max(count, 1),
-                    "val_ade": current,
+                    criterion: current,
                     "lr": optimizer.param_groups[0]["lr"],
                 }
             )
-            if current < best_ade:
-                best_ade, best_weights, best_epoch, stale = (
+            if current < best_score:
+                best_score, best_weights, best_epoch, stale = (
                     current,
                     weights.detach().clone(),
                     epoch,
@@ -131,9 +134,9 @@ class LearnedMerge(MergeMethod):
         context.progress.skip_to(params["epochs"] * steps)
 
         parameters = vectors.merge(best_weights)
-        selected: dict[str, Any] = {"best_epoch": best_epoch, "val_ade": best_ade}
+        selected: dict[str, Any] = {"best_epoch": best_epoch, criterion: best_score}
         before_finetune = None
-        if params["finetune_epochs"] > 0:
+        if finetune_epochs > 0:
             before_finetune = parameters
             model = copy.deepcopy(context.model)
             model.load_state_dict(context.full_state(parameters))
@@ -141,7 +144,7 @@ class LearnedMerge(MergeMethod):
                 model,
                 context.train,
                 context.val,
-                epochs=params["finetune_epochs"],
+                epochs=finetune_epochs,
                 lr=params["finetune_lr"],
                 patience=params["patience"],
                 batch_size=context.batch_size,

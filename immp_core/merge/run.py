@@ -13,6 +13,7 @@ from immp_core.data.samples import SampleSet
 from immp_core.merge.compatibility import check_compatible, member_labels
 from immp_core.merge.context import MergeContext, Progress, ProgressCallback, StopCallback
 from immp_core.merge.registry import merge_method
+from immp_core.merge.stages import merge_stages, qualified_group
 
 
 @dataclass
@@ -20,7 +21,8 @@ class MergeResult:
     """The merged state, the learned weights (None for closed-form), lineage and history."""
 
     state: dict[str, torch.Tensor]
-    weights: dict[str, dict[str, float]] | None  # member label -> group -> weight
+    # member label -> group -> weight; an earlier stage's groups read "forecaster/surr".
+    weights: dict[str, dict[str, float]] | None
     lineage: dict[str, Any]
     history: list[dict[str, Any]]
     state_before_finetune: dict[str, torch.Tensor] | None = None  # None: not fine-tuned
@@ -56,25 +58,52 @@ def run_merge(
     for index, state_hash in enumerate(hashes):
         first_of.setdefault(state_hash, index)
     distinct = sorted(first_of.values())
-    context = MergeContext(
-        theta0=theta0,
-        members=[members[i] for i in distinct],
-        labels=[labels[i] for i in distinct],
-        model=theta0.build_model().to(device),
-        train=target_train,
-        val=target_val,
-        device=device,
-        progress=Progress(progress, should_stop),
-        batch_size=resolved["batch_size"],
-        max_neighbors=resolved["max_neighbors"],
-        seed=resolved["seed"],
-    )
-    # Seeded for backbones that draw from torch's RNG (dropout); the caller's RNG is restored.
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(resolved["seed"])
-        output = plugin.run(context, resolved)
-    state = context.full_state(output.parameters)
-    context.progress.finish()
+    model = theta0.build_model().to(device)
+    stages = merge_stages(model, [members[i] for i in distinct], [labels[i] for i in distinct])
+    progress_tracker = Progress(progress, should_stop)
+    merged: dict[str, torch.Tensor] = {}
+    weights: dict[str, dict[str, float]] | None = None
+    history: list[dict[str, Any]] = []
+    selected: dict[str, Any] = {}
+    context = None
+    for index, stage in enumerate(stages):
+        progress_tracker.begin_stage(index, len(stages))
+        context = MergeContext(
+            theta0=theta0,
+            members=stage.members,
+            labels=stage.labels,
+            model=model,
+            train=target_train,
+            val=target_val,
+            device=device,
+            progress=progress_tracker,
+            batch_size=resolved["batch_size"],
+            max_neighbors=resolved["max_neighbors"],
+            seed=resolved["seed"],
+            stage=stage.name,
+            earlier=merged,
+        )
+        # Seeded for backbones that draw from torch's RNG (dropout); the caller's RNG is
+        # restored.
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(resolved["seed"])
+            output = plugin.run(context, resolved)
+        # Only the stage's own parameters: the later stages read them as fixed.
+        merged = {**merged, **{name: output.parameters[name] for name in context.parameter_names}}
+        history.extend({**entry, "stage": stage.name} for entry in output.history)
+        if stage.name == model.stages[-1]:
+            selected.update(output.selected)
+        else:
+            selected[stage.name] = output.selected
+        if output.weights is not None:
+            weights = weights or {}
+            for label, row in output.weights.items():
+                weights.setdefault(label, {}).update(
+                    {qualified_group(stage.name, g, model.stages[-1]): w for g, w in row.items()}
+                )
+    assert context is not None  # every backbone has at least one stage
+    state = context.full_state(merged)
+    progress_tracker.finish()
     lineage = {
         "method": method,
         "params": resolved,
@@ -93,8 +122,13 @@ def run_merge(
             for label, ckpt, state_hash in zip(labels, members, hashes, strict=True)
         ],
         "distinct_members": len(distinct),
-        "weights": output.weights,
-        "selected": output.selected,
+        "stages": [
+            {"stage": stage.name, "members": stage.labels, "carried": stage.carried}
+            for stage in stages
+        ],
+        "weights": weights,
+        "selected": selected,
     }
+    # Only the last stage fine-tunes; the earlier stages' merges are in its fixed tensors.
     before = None if output.before_finetune is None else context.full_state(output.before_finetune)
-    return MergeResult(state, output.weights, lineage, output.history, before)
+    return MergeResult(state, weights, lineage, history, before)

@@ -58,6 +58,20 @@ class Planner(nn.Module, ABC):
     def module_group(self, parameter_name: str) -> ModuleGroup:
         """The group of one parameter (every parameter is in exactly one group)."""
 
+    def stage_prediction(
+        self, batch: Batch, stage: str
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(prediction, target, mask) of what `stage` learns to predict (default: the plan).
+
+        Pre-merging scores a stage's checkpoints by the ADE of this prediction.
+        """
+        plan = self(batch)
+        return (
+            plan,
+            batch.ego_future,
+            torch.ones(plan.shape[:-1], dtype=torch.bool, device=plan.device),
+        )
+
     def stage_parameters(self, stage: str) -> list[str]:
         """Names of the parameters trained in `stage` (default: all)."""
         check_stage(self, stage)

@@ -179,6 +179,13 @@ class GameTheoretic(Planner):
         collision = chomp_collision_cost(plan, batch.neighbor_future, batch.neighbor_future_mask)
         return imitation + self.config.collision_weight * collision
 
+    def stage_prediction(
+        self, batch: Batch, stage: str
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        if stage == "forecaster":
+            return self.forecast(batch), batch.neighbor_future, batch.neighbor_future_mask
+        return super().stage_prediction(batch, stage)
+
     def stage_parameters(self, stage: str) -> list[str]:
         if stage not in self.stages:
             raise UnknownNameError(f"unknown stage '{stage}' (known: {', '.join(self.stages)})")

@@ -20,6 +20,7 @@ from immp_core.data.samples import SampleSet
 from immp_core.evaluate import PlanFunction, evaluate
 from immp_core.merge import MergeResult
 from immp_core.models.base import Planner
+from immp_core.models.registry import architecture_class
 
 BEST_MEMBER_RULE = "the pool member with the lowest target-val ADE"
 EVALUATED_SPLITS = ("val", "test")
@@ -60,7 +61,11 @@ def evaluate_job(
     member_val = [
         _finite(evaluate(_loaded(member_model, member.state), splits["val"])) for member in members
     ]
-    best = min(range(len(members)), key=lambda i: member_val[i].get("ade", math.inf))
+    # Only a last-stage member is a trained planner; an earlier stage's (a GameTheoretic
+    # forecaster checkpoint) plans with theta_0's planner.
+    last_stage = architecture_class(theta0.architecture).stages[-1]
+    planners = [i for i, member in enumerate(members) if member.meta.component == last_stage]
+    best = min(planners, key=lambda i: member_val[i].get("ade", math.inf))
     candidates: dict[str, Planner | PlanFunction] = {"merged": _model(theta0, result.state)}
     if result.state_before_finetune is not None:
         candidates["merged_before_finetune"] = _model(theta0, result.state_before_finetune)

@@ -20,6 +20,7 @@ from immp_core.data.samples import SampleSet
 from immp_core.device import resolve_device
 from immp_core.errors import ImmpError, OperationCancelledError
 from immp_core.merge import MergeResult, run_merge
+from immp_core.models.registry import architecture_class
 from service.jobs.evaluation import evaluate_job
 from service.jobs.reporter import LOG_LINES_KEPT, JobReporter, now
 from service.stores.blobs import BlobStore, blob_store_for_url, sha256_hex
@@ -209,7 +210,8 @@ def job_result(
     }
     merged_metrics = evaluation["target_test"]["merged"]
     meta = CheckpointMeta(
-        component=inputs.members[0].meta.component,
+        # The merged model plans: it is of the last stage, whatever its members' stages.
+        component=architecture_class(inputs.theta0.architecture).stages[-1],
         domain=inputs.dataset.name,
         selection="merged",
         epoch=None,

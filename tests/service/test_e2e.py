@@ -52,9 +52,10 @@ def test_pool_upload_merge_plan_and_listing(service_env, trained_pool) -> None:
     zoo = ZooClient(env.url, env.user_token, progress=False)
     pushed = zoo.push_pool(trained_pool)
     pool_ids = {row["id"] for row in pushed}
-    # theta_0 and one file per domain: after one epoch its 4 best-of and 1 interval roles
-    # hold the same tensors, stored once (the other roles are aliases in the manifest).
-    assert len(pool_ids) == 1 + len(SOURCES)
+    # theta_0 and two files per domain: after one epoch the planner's 4 best-of and 1
+    # interval roles hold the same tensors, stored once (the other roles are aliases in
+    # the manifest), and so do the forecaster's best-ADE and interval roles.
+    assert len(pool_ids) == 1 + 2 * len(SOURCES)
     assert {row["id"] for row in zoo.push_pool(trained_pool)} == pool_ids  # known: no copies
 
     table = thor_table()
@@ -71,7 +72,7 @@ def test_pool_upload_merge_plan_and_listing(service_env, trained_pool) -> None:
     )
     job = zoo.watch_job(accepted["id"], poll_s=0.2)
     assert job["status"] == "succeeded", (job["error"], job["log_tail"])
-    assert len(job["request"]["checkpoint_ids"]) == len(SOURCES)
+    assert len(job["request"]["checkpoint_ids"]) == 2 * len(SOURCES)  # both components
     assert zoo.jobs(sort="-created_at")[0]["id"] == job["id"]
 
     model = zoo.model(job["model_id"])
@@ -79,6 +80,11 @@ def test_pool_upload_merge_plan_and_listing(service_env, trained_pool) -> None:
     test_metrics = model["metrics"]["target_test"]
     for name in ("merged", "constant_velocity", "best_member"):
         assert math.isfinite(test_metrics[name]["ade"]), name
+    forecasters = {row["id"] for row in pushed if row["component"] == "forecaster"}
+    assert len(forecasters) == len(SOURCES)
+    for checkpoint_id, groups in model["weights"].items():
+        stage_of_groups = {group.partition("/")[1] == "/" for group in groups}
+        assert stage_of_groups == {checkpoint_id in forecasters}
 
     scenes = [scene_at(table, fraction)[0] for fraction in (0.82, 0.9, 0.95)]
     plans = zoo.plan(model["id"], scenes)["plans"]

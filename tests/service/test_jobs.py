@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import replace
 from typing import Any
 
 import pytest
@@ -23,6 +24,8 @@ from service.demo import THOR_FPS, scene_at, thor_table
 pytestmark = pytest.mark.parametrize("backend", BACKENDS, indirect=True)
 
 GROUPS = {"ego", "surr", "inter", "else"}
+# GameTheoretic merges its forecaster as a stage of its own, with its own weight columns.
+FORECASTER_GROUPS = {"forecaster/surr", "forecaster/inter", "forecaster/else"}
 
 
 def wait_for(env, job_id: str, done, timeout: float = 600) -> dict:
@@ -189,7 +192,13 @@ def test_job_runs_to_a_model_that_plans(module_service_env, pool, tiny_models) -
     assert model["lineage"]["checkpoint_ids"] == member_ids
     assert model["lineage"]["target_dataset_id"] == pool["dataset"]
     assert set(model["weights"]) == set(member_ids)
-    assert all(set(groups) == GROUPS for groups in model["weights"].values())
+    # Planner checkpoints only: the forecasters they carry are the forecaster stage's pool.
+    assert all(set(groups) == GROUPS | FORECASTER_GROUPS for groups in model["weights"].values())
+    assert model["lineage"]["stages"][0] == {
+        "stage": "forecaster",
+        "members": [member["label"] for member in model["lineage"]["members"]],
+        "carried": True,
+    }
     # The model shows the job's evaluation (the job adds the training history).
     assert model["metrics"] == {k: v for k, v in job["metrics"].items() if k != "history"}
     assert {"ade", "fde", "mr", "cr"} <= set(model["metrics"]["target_test"]["merged"])
@@ -219,6 +228,38 @@ def test_job_runs_to_a_model_that_plans(module_service_env, pool, tiny_models) -
     last = scene["ego_history"][-1]
     assert math.dist(plans[0][0], last) < 2.0
     assert math.dist(plans[0][-1], future[-1]) < 10.0
+
+
+def test_forecaster_checkpoints_merge_as_their_own_stage(
+    module_service_env, pool, tiny_models, upload_parts
+) -> None:
+    env = module_service_env
+    trained = tiny_models.member("eth", "best_ade", None, seed=3)
+    forecaster = Checkpoint(
+        trained.architecture,
+        trained.config,
+        replace(trained.meta, component="forecaster"),
+        {
+            name: tensor if name.startswith("forecaster.") else tiny_models.theta0.state[name]
+            for name, tensor in trained.state.items()
+        },
+    )
+    r = env.http.post("/checkpoints", headers=env.auth(), **upload_parts(forecaster))
+    assert r.status_code == 201, r.text
+    forecaster_id = r.json()["id"]
+    body = job_body(pool, checkpoint_ids=[forecaster_id, pool["eth"], pool["hotel"]])
+    r = env.http.post("/merge-jobs", headers=env.auth(), json=body)
+    assert r.status_code == 202, r.text
+    job = wait_for(env, r.json()["id"], finished)
+    assert job["status"] == "succeeded", (job["error"], job["log_tail"])
+    model = env.http.get(f"/models/{job['model_id']}", headers=env.auth()).json()
+    weights = model["weights"]
+    assert set(weights[forecaster_id]) == FORECASTER_GROUPS
+    assert set(weights[pool["eth"]]) == set(weights[pool["hotel"]]) == GROUPS
+    merged = env.http.get(f"/checkpoints/{model['checkpoint_id']}", headers=env.auth()).json()
+    assert merged["component"] == "planner"
+    # The best member beside the merge is a planner someone trained, never the forecaster.
+    assert model["metrics"]["best_member"]["checkpoint_id"] in (pool["eth"], pool["hotel"])
 
 
 def test_closed_form_method_has_no_learned_weights(module_service_env, pool) -> None:

@@ -26,6 +26,7 @@ from service.routes import (
     model_names,
     models,
     plan,
+    tokens,
 )
 from service.settings import Settings
 from service.stores.blobs import blob_store_for_url
@@ -90,6 +91,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         datasets,
         discovery,
         admin,
+        tokens,
         admin_page,
         jobs,
         models,

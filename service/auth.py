@@ -1,14 +1,16 @@
 """Bearer tokens: random secrets shown once, stored only as their sha256, with a role.
 
-Policy: every API route needs a token (user or admin); `/admin/*` needs an admin token.
-Only `/livez`, `/readyz`, `/metrics` and the OpenAPI pages are open, so a deployment
-never serves checkpoints or uploaded target data to someone without a token.
+Policy: every API route needs a token; `/admin/*` needs an admin token and registering a
+checkpoint a contributor (or admin) token. Only `/livez`, `/readyz`, `/metrics` and the
+OpenAPI pages are open, so a deployment never serves checkpoints or uploaded target data
+to someone without a token. A token may expire; an expired or revoked one is unknown.
 """
 
 from __future__ import annotations
 
 import hashlib
 import secrets
+from datetime import UTC, datetime, timedelta
 
 from service.errors import AuthError
 from service.stores.metadata import MetadataStore
@@ -22,10 +24,13 @@ def hash_secret(secret: str) -> str:
     return hashlib.sha256(secret.encode()).hexdigest()
 
 
-def create_token(store: MetadataStore, name: str, role: Role) -> tuple[str, TokenRecord]:
-    """A new token; the secret is returned here once and never stored."""
+def create_token(
+    store: MetadataStore, name: str, role: Role, *, lifetime: timedelta | None = None
+) -> tuple[str, TokenRecord]:
+    """A new token (expiring after `lifetime`, if given); the secret is returned once."""
     secret = TOKEN_PREFIX + secrets.token_urlsafe(32)
-    return secret, store.add_token(name, role, hash_secret(secret))
+    expires_at = None if lifetime is None else datetime.now(UTC) + lifetime
+    return secret, store.add_token(name, role, hash_secret(secret), expires_at)
 
 
 def ensure_token(store: MetadataStore, name: str, role: Role, secret: str) -> TokenRecord:
@@ -42,12 +47,28 @@ def authenticate(store: MetadataStore, secret: str | None) -> TokenRecord:
             code="missing_token",
         )
     token = store.find_token(hash_secret(secret))
-    if token is None or token.revoked:
-        raise AuthError("the bearer token is unknown or revoked", code="invalid_token")
+    if token is None or token.revoked or is_expired(token):
+        raise AuthError("the bearer token is unknown, revoked or expired", code="invalid_token")
     return token
+
+
+def is_expired(token: TokenRecord) -> bool:
+    return token.expires_at is not None and token.expires_at <= datetime.now(UTC)
+
+
+# Each role may do what the roles before it may.
+ROLE_RANK = {Role.USER: 0, Role.CONTRIBUTOR: 1, Role.ADMIN: 2}
 
 
 def require_role(token: TokenRecord, role: Role) -> TokenRecord:
-    if role is Role.ADMIN and token.role is not Role.ADMIN:
-        raise AuthError(f"token '{token.name}' is not an admin token", code="forbidden")
+    if ROLE_RANK[token.role] < ROLE_RANK[role]:
+        raise AuthError(
+            f"token '{token.name}' is not a{'n' if role is Role.ADMIN else ''} {role} token",
+            code="forbidden",
+        )
     return token
+
+
+def may_access(token: TokenRecord, owner_id: str | None) -> bool:
+    """Whether `token` may read or change a row owned by `owner_id` (None: no user owns it)."""
+    return token.role is Role.ADMIN or (owner_id is not None and owner_id == token.id)

@@ -1,13 +1,16 @@
-"""Service verbs of the `immp` command: `serve`, `db upgrade`, `token create`."""
+"""Service verbs of the `immp` command: `serve`, `db upgrade`, `token create/list/revoke`."""
 
 from __future__ import annotations
 
 import argparse
+import sys
+from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
 from service import client_cli, schema
-from service.auth import create_token
+from service.auth import create_token, is_expired
+from service.errors import NotFoundError
 from service.settings import Settings
 from service.stores.metadata import metadata_store_for_url
 from service.stores.records import Role
@@ -61,10 +64,36 @@ def token_create(args: argparse.Namespace) -> int:
     settings = _settings(args)
     store = metadata_store_for_url(settings.db_url)
     store.verify_schema(settings.upgrade_command)
-    role = Role.ADMIN if args.admin else Role.USER
-    secret, _record = create_token(store, args.name or role.value, role)
+    role = Role.ADMIN if args.admin else Role(args.role)
+    lifetime = None if args.expires_in_days is None else timedelta(days=args.expires_in_days)
+    secret, _record = create_token(store, args.name or role.value, role, lifetime=lifetime)
     # Scripts capture this line: the token and nothing else.
     print(secret)
+    return 0
+
+
+def token_list(args: argparse.Namespace) -> int:
+    settings = _settings(args)
+    store = metadata_store_for_url(settings.db_url)
+    store.verify_schema(settings.upgrade_command)
+    print(f"{'id':<30} {'role':<12} {'state':<8} {'expires':<26} name")
+    for token in store.list_tokens():
+        state = "revoked" if token.revoked else "expired" if is_expired(token) else "live"
+        expires = "never" if token.expires_at is None else token.expires_at.isoformat()
+        print(f"{token.id:<30} {token.role.value:<12} {state:<8} {expires:<26} {token.name}")
+    return 0
+
+
+def token_revoke(args: argparse.Namespace) -> int:
+    settings = _settings(args)
+    store = metadata_store_for_url(settings.db_url)
+    store.verify_schema(settings.upgrade_command)
+    try:
+        token = store.revoke_token(args.token_id)
+    except NotFoundError as error:
+        print(f"immp token revoke: {error.message}", file=sys.stderr)
+        return 2
+    print(f"revoked {token.id} ({token.name})")
     return 0
 
 
@@ -86,9 +115,25 @@ def register(subparsers: Any) -> None:
     token_verbs = token_parser.add_subparsers(dest="token_verb", required=True)
     create_parser = token_verbs.add_parser("create", help="print a new bearer token")
     create_parser.add_argument("--admin", action="store_true", help="an admin token")
+    create_parser.add_argument(
+        "--role",
+        choices=[role.value for role in Role],
+        default=Role.USER.value,
+        help="user: datasets, merges, plans; contributor: also registers checkpoints",
+    )
     create_parser.add_argument("--name", default=None, help="a label for the token")
+    create_parser.add_argument(
+        "--expires-in-days", type=float, default=None, help="default: never expires"
+    )
     _state_dir_option(create_parser)
     create_parser.set_defaults(handler=token_create)
+    list_parser = token_verbs.add_parser("list", help="every token: id, role, state, expiry")
+    _state_dir_option(list_parser)
+    list_parser.set_defaults(handler=token_list)
+    revoke_parser = token_verbs.add_parser("revoke", help="revoke a token by its id")
+    revoke_parser.add_argument("token_id", help="the id `immp token list` shows (tok_...)")
+    _state_dir_option(revoke_parser)
+    revoke_parser.set_defaults(handler=token_revoke)
 
     # The main job and its walk-through (service/bootstrap.py, service/demo.py).
     quick_parser = subparsers.add_parser(

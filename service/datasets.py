@@ -23,6 +23,7 @@ def register_dataset(
     fps: float,
     filename: str | None,
     max_bytes: int,
+    owner_id: str | None,
 ) -> DatasetRecord:
     """Parse and split the table first; store the CSV blob and the row only if all is well."""
     check_dataset_name(name)
@@ -44,4 +45,6 @@ def register_dataset(
             code="empty_split",
         )
     key = blobs.put(data)
-    return store.add_dataset(NewDataset(name=name, fps=fps, sha256=key, splits=counts))
+    return store.add_dataset(
+        NewDataset(name=name, fps=fps, sha256=key, splits=counts, owner_id=owner_id)
+    )

@@ -57,3 +57,10 @@ def get_admin_token(token: UserToken) -> TokenRecord:
 
 
 AdminToken = Annotated[TokenRecord, Depends(get_admin_token)]
+
+
+def get_contributor_token(token: UserToken) -> TokenRecord:
+    return require_role(token, Role.CONTRIBUTOR)
+
+
+ContributorToken = Annotated[TokenRecord, Depends(get_contributor_token)]

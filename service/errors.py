@@ -37,6 +37,10 @@ class PayloadTooLargeError(ServiceError):
     code = "payload_too_large"
 
 
+class QuotaExceededError(ServiceError):
+    code = "quota_exceeded"
+
+
 class BodyTimeoutError(ServiceError):
     code = "body_timeout"
 
@@ -99,6 +103,7 @@ ERROR_STATUS: dict[str, int] = {
     "model_name_busy": 409,
     "method_not_allowed": 405,
     "conflict": 409,
+    "quota_exceeded": 429,
     # auth
     "missing_token": 401,
     "invalid_token": 401,

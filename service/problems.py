@@ -27,6 +27,7 @@ TITLES: dict[int, str] = {
     413: "Upload too large",
     415: "Unsupported file type",
     422: "Invalid input",
+    429: "Too many requests",
     500: "Internal server error",
     503: "Service unavailable",
 }

@@ -40,6 +40,8 @@ class Settings(BaseSettings):
     max_upload_bytes: int = Field(default=64 * 1024 * 1024, gt=0)
     # Bodies that are not uploads (/plan, /merge-jobs JSON): 256 scenes fit in ~6 MB.
     max_json_body_bytes: int = Field(default=8 * 1024 * 1024, gt=0)
+    # Queued + running merge jobs one token may have at a time.
+    max_active_jobs_per_token: int = Field(default=4, gt=0)
     # A body still arriving after this long is answered 408 (slow-client protection).
     body_timeout_seconds: float = Field(default=60.0, gt=0)
     # The largest backbone a checkpoint's config may describe, checked before it is built.

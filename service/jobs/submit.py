@@ -147,7 +147,9 @@ def _params(request: MergeJobIn) -> dict[str, Any]:
     return method.resolve({**job_defaults(request.method, request.architecture), **given})
 
 
-def submit_job(store: MetadataStore, executor: JobExecutor, request: MergeJobIn) -> MergeJobRecord:
+def submit_job(
+    store: MetadataStore, executor: JobExecutor, request: MergeJobIn, *, owner_id: str | None
+) -> MergeJobRecord:
     """Check everything a worker will need, then queue the job with its pool fixed by id."""
     params = _params(request)
     dataset = store.get_dataset(request.target_dataset_id)
@@ -168,7 +170,8 @@ def submit_job(store: MetadataStore, executor: JobExecutor, request: MergeJobIn)
             "checkpoint_ids": [member.id for member in members],
             "theta0_checkpoint_id": init.id,
             "params": params,
-        }
+        },
+        owner_id=owner_id,
     )
     executor.submit(job.id)
     return job

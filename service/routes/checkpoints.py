@@ -7,7 +7,7 @@ from typing import Annotated
 from fastapi import APIRouter, File, Form, Response, UploadFile, status
 
 from service import checkpoints
-from service.deps import BlobStoreDep, MetadataStoreDep, SettingsDep, UserToken
+from service.deps import BlobStoreDep, ContributorToken, MetadataStoreDep, SettingsDep, UserToken
 from service.listing import CheckpointQueryDep
 from service.schemas import CheckpointOut, CheckpointPage
 
@@ -26,7 +26,7 @@ def upload_checkpoint(
     store: MetadataStoreDep,
     blobs: BlobStoreDep,
     settings: SettingsDep,
-    _token: UserToken,
+    _token: ContributorToken,
 ) -> CheckpointOut:
     """Register a checkpoint: 201 when new, 200 with the existing row for known bytes."""
     record, created = checkpoints.register_checkpoint(

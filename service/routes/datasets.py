@@ -9,6 +9,7 @@ from fastapi import APIRouter, File, Form, Response, UploadFile, status
 from service import datasets
 from service.deps import BlobStoreDep, MetadataStoreDep, SettingsDep, UserToken
 from service.listing import DatasetQueryDep
+from service.ownership import owned_dataset, owner_filter
 from service.schemas import DatasetOut, DatasetPage
 
 router = APIRouter(tags=["datasets"])
@@ -23,7 +24,7 @@ def upload_dataset(
     store: MetadataStoreDep,
     blobs: BlobStoreDep,
     settings: SettingsDep,
-    _token: UserToken,
+    token: UserToken,
 ) -> DatasetOut:
     """Register a target recording; answers the samples per time split."""
     record = datasets.register_dataset(
@@ -34,19 +35,20 @@ def upload_dataset(
         fps=fps,
         filename=file.filename,
         max_bytes=settings.max_upload_bytes,
+        owner_id=token.id,
     )
     response.headers["Location"] = f"/datasets/{record.id}"
     return DatasetOut.of(record)
 
 
 @router.get("/datasets")
-def list_datasets(
-    query: DatasetQueryDep, store: MetadataStoreDep, _token: UserToken
-) -> DatasetPage:
-    """Registered target recordings, optionally of one name, keyset-paginated."""
-    return DatasetPage.of(store.list_datasets(query))
+def list_datasets(query: DatasetQueryDep, store: MetadataStoreDep, token: UserToken) -> DatasetPage:
+    """The caller's target recordings (an admin's: all), optionally of one name."""
+    owned = query.model_copy(update={"owner_id": owner_filter(token)})
+    return DatasetPage.of(store.list_datasets(owned))
 
 
 @router.get("/datasets/{dataset_id}")
-def get_dataset(dataset_id: str, store: MetadataStoreDep, _token: UserToken) -> DatasetOut:
-    return DatasetOut.of(store.get_dataset(dataset_id))
+def get_dataset(dataset_id: str, store: MetadataStoreDep, token: UserToken) -> DatasetOut:
+    """One of the caller's recordings (404 for anyone else's, unless an admin asks)."""
+    return DatasetOut.of(owned_dataset(store, token, dataset_id))

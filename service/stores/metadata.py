@@ -50,6 +50,7 @@ class CheckpointQuery(ListQuery):
 
 class DatasetQuery(ListQuery):
     name: str | None = None
+    owner_id: str | None = None  # only this token's uploads
 
 
 class ModelQuery(ListQuery):
@@ -59,6 +60,7 @@ class ModelQuery(ListQuery):
 
 class JobQuery(ListQuery):
     statuses: list[JobStatus] | None = None
+    owner_id: str | None = None  # only this token's jobs
 
 
 class MetadataStore(ABC):
@@ -109,8 +111,8 @@ class MetadataStore(ABC):
 
     # merge jobs and merged models
     @abstractmethod
-    def add_job(self, request: dict[str, Any]) -> MergeJobRecord:
-        """A new job in status `queued`."""
+    def add_job(self, request: dict[str, Any], owner_id: str | None = None) -> MergeJobRecord:
+        """A new job in status `queued`, owned by the token `owner_id`."""
 
     @abstractmethod
     def get_job(self, job_id: str) -> MergeJobRecord:
@@ -220,7 +222,13 @@ class MetadataStore(ABC):
 
     # tokens
     @abstractmethod
-    def add_token(self, name: str, role: Role, secret_sha256: str) -> TokenRecord: ...
+    def add_token(
+        self, name: str, role: Role, secret_sha256: str, expires_at: datetime | None = None
+    ) -> TokenRecord: ...
+
+    @abstractmethod
+    def list_tokens(self) -> list[TokenRecord]:
+        """Every token, oldest first (hashes are never part of a record)."""
 
     @abstractmethod
     def find_token(self, secret_sha256: str) -> TokenRecord | None:

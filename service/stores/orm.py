@@ -79,6 +79,8 @@ class DatasetRow(Base):
     sha256: Mapped[str] = mapped_column(String(SHA256_LENGTH), index=True)
     splits: Mapped[dict[str, Any]]
     created_at: Mapped[datetime]
+    # The token that uploaded it; NULL for rows older than revision 0005 (admins only).
+    owner_id: Mapped[str | None] = mapped_column(String(ID_LENGTH), index=True)
 
 
 class MergeJobRow(Base):
@@ -102,6 +104,8 @@ class MergeJobRow(Base):
     # Who runs it (a claim token) and until when; only that owner's writes land (0004).
     owner: Mapped[str | None] = mapped_column(String(64))
     lease_expires_at: Mapped[datetime | None]
+    # The token that submitted it; NULL for rows older than revision 0005 (admins only).
+    owner_id: Mapped[str | None] = mapped_column(String(ID_LENGTH), index=True)
 
 
 class ModelRow(Base):
@@ -148,7 +152,8 @@ class TokenRow(Base):
 
     id: Mapped[str] = mapped_column(String(ID_LENGTH), primary_key=True)
     name: Mapped[str] = mapped_column(String(128))
-    role: Mapped[str] = mapped_column(String(8))
+    role: Mapped[str] = mapped_column(String(16))
     secret_sha256: Mapped[str] = mapped_column(String(SHA256_LENGTH), unique=True)
     created_at: Mapped[datetime]
     revoked: Mapped[bool] = mapped_column(Boolean)
+    expires_at: Mapped[datetime | None]  # NULL: never expires

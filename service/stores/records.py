@@ -13,7 +13,11 @@ SELECTIONS = ("init", "best_ade", "best_fde", "best_cr", "best_mr", "epoch", "me
 
 
 class Role(StrEnum):
+    """Users upload datasets, merge and plan; contributors may also register checkpoints
+    into the pool; admins may do everything, on every owner's rows."""
+
     USER = "user"
+    CONTRIBUTOR = "contributor"
     ADMIN = "admin"
 
 
@@ -56,6 +60,7 @@ class NewDataset(Record):
     fps: float
     sha256: str
     splits: dict[str, int]
+    owner_id: str | None = None  # the uploading token; None: rows older than revision 0005
 
 
 class DatasetRecord(NewDataset):
@@ -69,6 +74,7 @@ class TokenRecord(Record):
     role: Role
     created_at: datetime
     revoked: bool
+    expires_at: datetime | None = None
 
 
 class MergeJobRecord(Record):
@@ -88,6 +94,7 @@ class MergeJobRecord(Record):
     heartbeat_at: datetime | None
     owner: str | None
     lease_expires_at: datetime | None
+    owner_id: str | None = None  # the submitting token; None: rows older than revision 0005
 
 
 class NewModel(Record):

@@ -318,13 +318,16 @@ class SqlMetadataStore(MetadataStore):
         stmt = select(DatasetRow)
         if query.name is not None:
             stmt = stmt.where(DatasetRow.name == query.name)
+        if query.owner_id is not None:
+            stmt = stmt.where(DatasetRow.owner_id == query.owner_id)
         columns = {key: getattr(DatasetRow, key) for key in DATASET_SORT_KEYS}
         return self._page(stmt, DatasetRow, columns, query, _dataset_record)
 
     # merge jobs and merged models
-    def add_job(self, request: dict[str, Any]) -> MergeJobRecord:
+    def add_job(self, request: dict[str, Any], owner_id: str | None = None) -> MergeJobRecord:
         row = MergeJobRow(
             id=new_id("job_"),
+            owner_id=owner_id,
             status=JobStatus.QUEUED.value,
             request=request,
             progress=0.0,
@@ -354,6 +357,8 @@ class SqlMetadataStore(MetadataStore):
         stmt = select(MergeJobRow)
         if query.statuses:
             stmt = stmt.where(MergeJobRow.status.in_([s.value for s in query.statuses]))
+        if query.owner_id is not None:
+            stmt = stmt.where(MergeJobRow.owner_id == query.owner_id)
         columns = {key: getattr(MergeJobRow, key) for key in JOB_SORT_KEYS}
         return self._page(stmt, MergeJobRow, columns, query, _job_record)
 
@@ -606,7 +611,9 @@ class SqlMetadataStore(MetadataStore):
             return [_alias_record(row) for row in session.scalars(stmt)]
 
     # tokens
-    def add_token(self, name: str, role: Role, secret_sha256: str) -> TokenRecord:
+    def add_token(
+        self, name: str, role: Role, secret_sha256: str, expires_at: datetime | None = None
+    ) -> TokenRecord:
         row = TokenRow(
             id=new_id("tok_"),
             name=name,
@@ -614,10 +621,16 @@ class SqlMetadataStore(MetadataStore):
             secret_sha256=secret_sha256,
             created_at=utcnow(),
             revoked=False,
+            expires_at=expires_at,
         )
         with self._session() as session:
             session.add(row)
         return TokenRecord.model_validate(row, from_attributes=True)
+
+    def list_tokens(self) -> list[TokenRecord]:
+        with self._session() as session:
+            rows = session.scalars(select(TokenRow).order_by(TokenRow.created_at, TokenRow.id))
+            return [TokenRecord.model_validate(row, from_attributes=True) for row in rows]
 
     def find_token(self, secret_sha256: str) -> TokenRecord | None:
         with self._session() as session:

@@ -195,7 +195,8 @@ def service_running(
         app = create_app(settings)
         store = app.state.metadata_store
         admin_token, _ = create_token(store, "test-admin", Role.ADMIN)
-        user_token, _ = create_token(store, "test-user", Role.USER)
+        # The default token registers checkpoints too, so it is a contributor's.
+        user_token, _ = create_token(store, "test-contributor", Role.CONTRIBUTOR)
         with running_server(app) as url, httpx.Client(base_url=url, timeout=60) as http:
             yield ServiceEnv(settings, app, url, http, admin_token, user_token)
         # The app's own pool must let go before the database can be dropped cleanly.

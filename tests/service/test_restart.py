@@ -56,7 +56,7 @@ def wait_job(http, url, job_id, auth, done, timeout=300) -> dict:
 def test_kill_during_job_and_upload(tmp_path, spawn_server, tiny_models, upload_parts) -> None:
     data_dir = tmp_path / "immp"
     settings = migrated_settings(data_dir)
-    token, _ = create_token(metadata_store_for_url(settings.db_url), "restart", Role.USER)
+    token, _ = create_token(metadata_store_for_url(settings.db_url), "restart", Role.CONTRIBUTOR)
     auth = {"Authorization": f"Bearer {token}"}
     http = httpx.Client(timeout=60)
 

@@ -58,6 +58,8 @@ def test_restart_sweeps_orphan_blobs_and_temp_files_but_keeps_registered_ones(
             "immp_core.cli",
             "token",
             "create",
+            "--role",
+            "contributor",
             "--data-dir",
             str(settings.state_dir),
         ],

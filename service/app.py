@@ -11,6 +11,7 @@ from fastapi import FastAPI
 from service import lifecycle
 from service.auth_gate import AuthGateMiddleware
 from service.body_limit import BodyLimitMiddleware
+from service.docs import install_offline_docs
 from service.jobs.local import LocalExecutor
 from service.metrics import MetricsMiddleware, RequestMetrics
 from service.planning import ModelCache
@@ -67,7 +68,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         description=DESCRIPTION,
         version="0.1.0",
         lifespan=lifespan,
+        # Both default pages load scripts from a CDN; /docs is served locally instead.
+        docs_url=None,
+        redoc_url=None,
     )
+    install_offline_docs(app)
     app.state.settings = settings
     app.state.metadata_store = metadata_store
     app.state.blob_store = blob_store

@@ -109,14 +109,16 @@ def quickstart(args: argparse.Namespace) -> int:
     store = metadata_store_for_url(settings.db_url)
     blobs = blob_store_for_url(settings.blobs_url)
     new, known = register_pool(store, blobs, pool_dir, settings)
-    token = admin_token(store, settings.state_dir)
+    admin_token(store, settings.state_dir)
+    token_path = settings.state_dir / TOKEN_FILE
     url = f"http://{args.host}:{args.port}"
+    # The secret stays in its owner-only file: stdout ends up in logs and terminals.
     print(
         f"\npool: {new} checkpoint(s) registered, {known} already known ({pool_dir})\n"
         f"database: {settings.db_url}\n"
         f"API docs: {url}/docs\n"
-        f"admin token (also in {settings.state_dir / TOKEN_FILE}): {token}\n"
-        f"pool listing: curl -H 'Authorization: Bearer {token}' {url}/admin/pool\n"
+        f"admin token: in {token_path} (mode 0600)\n"
+        f'pool listing: curl -H "Authorization: Bearer $(cat {token_path})" {url}/admin/pool\n'
         f"next, in another shell: .venv/bin/immp demo --url {url}\n",
         flush=True,
     )

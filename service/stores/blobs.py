@@ -13,6 +13,7 @@ from pathlib import Path
 from urllib.parse import unquote, urlsplit
 
 from service.errors import InvalidInputError
+from service.stores.permissions import OWNER_ONLY_DIR, OWNER_ONLY_FILE
 
 SHA256_KEY = re.compile(r"[0-9a-f]{64}")
 TEMP_PREFIX = ".tmp-"
@@ -76,10 +77,12 @@ class FileBlobStore(BlobStore):
             # A fresh put of old bytes: the sweep's grace period starts again for them.
             os.utime(path)
             return key
-        path.parent.mkdir(parents=True, exist_ok=True)
+        path.parent.mkdir(mode=OWNER_ONLY_DIR, parents=True, exist_ok=True)
         temp = path.parent / f"{TEMP_PREFIX}{secrets.token_hex(8)}"
         try:
-            with open(temp, "xb") as handle:
+            # Uploaded targets and checkpoints: readable by the service's user only.
+            fd = os.open(temp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, OWNER_ONLY_FILE)
+            with os.fdopen(fd, "wb") as handle:
                 handle.write(data)
                 handle.flush()
                 os.fsync(handle.fileno())
@@ -123,7 +126,7 @@ class FileBlobStore(BlobStore):
         return removed
 
     def check_writable(self) -> None:
-        self.root.mkdir(parents=True, exist_ok=True)
+        self.root.mkdir(mode=OWNER_ONLY_DIR, parents=True, exist_ok=True)
         probe = self.root / f"{TEMP_PREFIX}probe-{secrets.token_hex(4)}"
         probe.write_bytes(b"")
         probe.unlink()

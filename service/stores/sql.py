@@ -5,6 +5,7 @@ from __future__ import annotations
 import base64
 import binascii
 import json
+import os
 import secrets
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -51,6 +52,7 @@ from service.stores.orm import (
     TokenRow,
     utcnow,
 )
+from service.stores.permissions import OWNER_ONLY_DIR, OWNER_ONLY_FILE
 from service.stores.records import (
     CheckpointRecord,
     DatasetRecord,
@@ -87,7 +89,7 @@ def create_sql_engine(url: str) -> Engine:
     if parsed.get_backend_name() != "sqlite":
         return create_engine(parsed, pool_pre_ping=True)
     if parsed.database and parsed.database != ":memory:":
-        Path(parsed.database).parent.mkdir(parents=True, exist_ok=True)
+        _owner_only_file(Path(parsed.database))
     engine = create_engine(parsed)
 
     @event.listens_for(engine, "connect")
@@ -99,6 +101,16 @@ def create_sql_engine(url: str) -> Engine:
         cursor.close()
 
     return engine
+
+
+def _owner_only_file(path: Path) -> None:
+    """Create the SQLite file (and its folder) readable by the service's user only.
+
+    SQLite gives its -wal and -shm files the database file's mode, so they follow.
+    """
+    path.parent.mkdir(mode=OWNER_ONLY_DIR, parents=True, exist_ok=True)
+    if not path.exists():
+        os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, OWNER_ONLY_FILE))
 
 
 def new_id(prefix: str) -> str:

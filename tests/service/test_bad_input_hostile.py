@@ -200,6 +200,102 @@ CASES: dict[str, tuple[Callable[..., httpx.Response], int, str]] = {
         422,
         "validation_error",
     ),
+    "plan with no scenes": (lambda e, m, u: post_plan(e, []), 422, "validation_error"),
+    "plan with 257 scenes": (
+        lambda e, m, u: post_plan(e, [scene(still_ego())] * 257),
+        422,
+        "validation_error",
+    ),
+    "plan with 65 neighbours": (
+        lambda e, m, u: post_plan(e, [scene(still_ego(), [still_ego()] * 65)]),
+        422,
+        "validation_error",
+    ),
+    "plan history of 7 points": (
+        lambda e, m, u: post_plan(e, [scene(still_ego()[:7])]),
+        422,
+        "validation_error",
+    ),
+    "plan point of 3 coordinates": (
+        lambda e, m, u: post_plan(e, [scene([*still_ego()[:7], [1.0, 2.0, 3.0]])]),
+        422,
+        "validation_error",
+    ),
+    "plan unknown model": (
+        lambda e, m, u: post_plan(e, [scene(still_ego())]),
+        404,
+        "model_not_found",
+    ),
+    "plan empty model id": (
+        lambda e, m, u: e.http.post(
+            "/plan", headers=e.auth(), json={"model_id": "", "scenes": [scene(still_ego())]}
+        ),
+        422,
+        "validation_error",
+    ),
+    "plan extra field": (
+        lambda e, m, u: e.http.post(
+            "/plan",
+            headers=e.auth(),
+            json={"model_id": "m", "scenes": [scene(still_ego())], "debug": True},
+        ),
+        422,
+        "validation_error",
+    ),
+    "plan body not JSON": (lambda e, m, u: raw_plan(e, "{model_id"), 422, "validation_error"),
+    "header length 2^63": (
+        lambda e, m, u: post_ckpt(
+            e, u(member(m, 8), data=(2**63).to_bytes(8, "little") + b"{}" * 8)
+        ),
+        422,
+        "invalid_checkpoint",
+    ),
+    "header a JSON string": (
+        lambda e, m, u: post_ckpt(e, u(member(m, 9), data=safetensors_bytes('"tensor"'))),
+        422,
+        "invalid_checkpoint",
+    ),
+    "header format version 2": (header_case(10, immp_format="2"), 422, "invalid_checkpoint"),
+    "header meta without epoch": (
+        header_case(11, meta=json.dumps({"component": "planner"})),
+        422,
+        "invalid_checkpoint",
+    ),
+    # --- tokens over the API
+    "user creates a token": (
+        lambda e, m, u: e.http.post("/admin/tokens", headers=e.auth(), json={"name": "x"}),
+        403,
+        "forbidden",
+    ),
+    "token of an unknown role": (
+        lambda e, m, u: e.http.post(
+            "/admin/tokens", headers=e.admin, json={"name": "x", "role": "root"}
+        ),
+        422,
+        "validation_error",
+    ),
+    "token expiring in 0 days": (
+        lambda e, m, u: e.http.post(
+            "/admin/tokens", headers=e.admin, json={"name": "x", "expires_in_days": 0}
+        ),
+        422,
+        "validation_error",
+    ),
+    "token with an empty name": (
+        lambda e, m, u: e.http.post("/admin/tokens", headers=e.admin, json={"name": ""}),
+        422,
+        "validation_error",
+    ),
+    "revoke an unknown token": (
+        lambda e, m, u: e.http.post("/admin/tokens/tok_nope/revoke", headers=e.admin),
+        404,
+        "not_found",
+    ),
+    "user lists tokens": (
+        lambda e, m, u: e.http.get("/admin/tokens", headers=e.auth()),
+        403,
+        "forbidden",
+    ),
     "plan NaN literal": (
         lambda e, m, u: raw_plan(
             e,

@@ -8,5 +8,32 @@ sleeping (load ~19); a user's own OMP_WAIT_POLICY wins.
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
+@pytest.fixture(scope="session")
+def tiny_premerge() -> Callable[[str, Path, int], None]:
+    """Pre-merges one source into a pool folder: a GameTheoretic of width 8 on 32 samples."""
+    from immp_core.pretrain import pretrain_domain
+
+    def premerge(source: str, out: Path, epochs: int) -> None:
+        pretrain_domain(
+            "gametheoretic",
+            source,
+            out,
+            epochs=epochs,
+            interval=1,
+            seed=0,
+            config={"hidden": 8},
+            batch_size=32,
+            max_train_samples=32,
+            device="cpu",
+            progress=False,
+        )
+
+    return premerge

@@ -4,6 +4,7 @@ scores beside IMMP's weights (Fig. 3) are target val ones."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +20,6 @@ from immp_core.experiment.ranking import zero_shot_val_ade
 from immp_core.experiment.runner import METHODS, _run_seed
 from immp_core.merge import run_merge
 from immp_core.pool import load_pool
-from immp_core.pretrain import pretrain_domain
 
 SOURCE = "eth"  # the smallest val split: DG selects on it
 TINY = Budget(
@@ -45,21 +45,11 @@ class SealedSplit:
 
 
 @pytest.fixture(scope="module")
-def pool_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def pool_dir(
+    tmp_path_factory: pytest.TempPathFactory, tiny_premerge: Callable[[str, Path, int], None]
+) -> Path:
     out = tmp_path_factory.mktemp("pool")
-    pretrain_domain(
-        "gametheoretic",
-        SOURCE,
-        out,
-        epochs=2,
-        interval=1,
-        seed=0,
-        config={"hidden": 8},
-        batch_size=32,
-        max_train_samples=32,
-        device="cpu",
-        progress=False,
-    )
+    tiny_premerge(SOURCE, out, 2)
     return out
 
 

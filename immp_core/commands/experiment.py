@@ -15,11 +15,7 @@ from immp_core.experiment.budget import (
     POOL_COMPOSITIONS,
     Budget,
 )
-from immp_core.experiment.plots import (
-    plot_sample_plans,
-    plot_source_ranking,
-    plot_weight_heatmap,
-)
+from immp_core.experiment.plots import plot_immp_ranking, plot_sample_plans, plot_weight_heatmap
 from immp_core.experiment.report import source_rankings, write_reports
 from immp_core.experiment.runner import run_experiment
 from immp_core.losses import IMITATION_LOSSES
@@ -121,11 +117,11 @@ def experiment(args: argparse.Namespace) -> int:
             f"IMMP merge weights, {title} (seed 0)",
             last_stage=architecture_class(args.arch).stages[-1],
         )
-    immp_rankings = [r for r in source_rankings(result) if r["method"] == "immp"]
-    if immp_rankings and immp_rankings[0]["val_ade"]:
-        plot_source_ranking(
-            immp_rankings[0], args.out / "ranking.png", f"IMMP sources, {title} (seed 0)"
-        )
+    plot_immp_ranking(
+        source_rankings(result.runs, result.source_val_ade, args.arch),
+        args.out / "ranking.png",
+        f"IMMP sources, {title}",
+    )
     chosen = ("Constant velocity", "Target only", "Ensemble-WTA", "IMMP", "IMMP + Finetune")
     plot_sample_plans(
         load_split(args.target, "test"),

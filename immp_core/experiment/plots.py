@@ -80,5 +80,14 @@ def plot_source_ranking(ranking: dict[str, Any], out: Path, title: str) -> None:
     plt.close(fig)
 
 
+def plot_immp_ranking(rankings: list[dict[str, Any]], out: Path, title: str) -> bool:
+    """`plot_source_ranking` of the first module-level IMMP run (its seed in the title);
+    False where there is none."""
+    immp = [r for r in rankings if r["method"] == "immp" and r["val_ade"]]
+    if immp:
+        plot_source_ranking(immp[0], out, f"{title} (seed {immp[0]['seed']})")
+    return bool(immp)
+
+
 def plot_sample_plans(test: SampleSet, plans: dict[str, np.ndarray], out: Path, title: str) -> None:
     plot_scenes(test, out, title=title, count=6, seed=0, plans=plans)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 from collections import defaultdict
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -12,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from immp_core.experiment.ranking import source_ranking
-from immp_core.experiment.runner import ExperimentResult
+from immp_core.experiment.runner import ExperimentResult, MethodRun
 from immp_core.models.registry import architecture_class
 
 TABLE_METRICS = ("ade", "cr", "fde", "mr", "jerk")  # the paper's column order, then jerk
@@ -45,19 +46,20 @@ def summarise(result: ExperimentResult) -> list[dict[str, Any]]:
     return rows
 
 
-def source_rankings(result: ExperimentResult) -> list[dict[str, Any]]:
+def source_rankings(
+    runs: Sequence[MethodRun], val_ade: Mapping[str, float], architecture: str
+) -> list[dict[str, Any]]:
     """For every run with learned weights (IMMP, each seed and granularity): its weights
     summed per source and rho against the sources' zero-shot target val ADE."""
-    last_stage = architecture_class(result.architecture).stages[-1]
+    last_stage = architecture_class(architecture).stages[-1]
     return [
-        {"method": run.method, "seed": run.seed}
-        | source_ranking(run.weights, result.source_val_ade, last_stage)
-        for run in result.runs
+        {"method": run.method, "seed": run.seed} | source_ranking(run.weights, val_ade, last_stage)
+        for run in runs
         if run.weights
     ]
 
 
-def _ranking_lines(rankings: list[dict[str, Any]], val_ade: dict[str, float]) -> list[str]:
+def ranking_lines(rankings: list[dict[str, Any]], val_ade: Mapping[str, float]) -> list[str]:
     """The Fig. 3 section of results.md: module-level IMMP, one weight column per seed."""
     runs = [r for r in rankings if r["method"] == "immp"]
     if not runs or not val_ade:
@@ -105,7 +107,7 @@ def write_reports(
 ) -> list[dict[str, Any]]:
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = summarise(result)
-    rankings = source_rankings(result)
+    rankings = source_rankings(result.runs, result.source_val_ade, result.architecture)
     payload = {
         "target": result.target,
         "architecture": result.architecture,
@@ -156,7 +158,7 @@ def write_reports(
         "",
         CR_NOTE,
         "",
-        *_ranking_lines(rankings, result.source_val_ade),
+        *ranking_lines(rankings, result.source_val_ade),
         f"Command: `{command}`",
         "",
         f"Wall time: {wall_seconds / 60:.1f} min (pool building {result.pool_seconds / 60:.1f} "

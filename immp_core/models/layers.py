@@ -78,7 +78,7 @@ class MaskedAttention(nn.Module):
         self.query = nn.Linear(dim, dim)
         self.key = nn.Linear(dim, dim)
         self.value = nn.Linear(dim, dim)
-        self.scale = dim ** -0.5
+        self.scale = dim**-0.5
 
     def forward(
         self, queries: torch.Tensor, keys: torch.Tensor, key_mask: torch.Tensor

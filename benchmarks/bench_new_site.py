@@ -12,7 +12,7 @@ merged planner, constant velocity and the pool's best member chosen on target va
 the merged ADE relative to each (the bar: at least 5 % below constant velocity).
 
     .venv/bin/python benchmarks/bench_new_site.py --site zara2 --epochs 1 --max-train-samples 300 \
-        --fraction 0.3                                                 # a smoke test
+        --fraction 0.35                                                # a smoke test
     .venv/bin/python benchmarks/bench_new_site.py --site zara2 --pool DIR   # a pool built before
 """
 

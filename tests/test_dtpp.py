@@ -167,7 +167,8 @@ def test_a_few_adam_steps_lower_the_loss(samples: SampleSet):
     batch = collate(samples, np.arange(64))
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-2)
     losses = []
-    for _ in range(6):
+    # 12 steps: on THÖR's causal inputs the first six stay on a plateau (3.77 -> 3.78).
+    for _ in range(12):
         loss = model.loss(batch, "planner")
         optimizer.zero_grad()
         loss.backward()
@@ -207,7 +208,8 @@ def test_pool_keeps_every_epoch_and_merges_from_the_cli(tmp_path: Path):
     pretrain += ["--epochs", "2", "--max-train-samples", "16", "--batch-size", "64"]
     assert main([*pretrain, "--device", "cpu", "--no-progress"]) == 0
     entries = read_manifest(pool_dir)["entries"]
-    assert sorted(e["epoch"] for e in entries if e["selection"] == "epoch") == [1, 2]
+    roles = [role for e in entries for role in [e, *e["aliases"]]]  # twins are aliases
+    assert sorted(r["epoch"] for r in roles if r["selection"] == "epoch") == [1, 2]
     out = tmp_path / "merged.safetensors"
     merge = ["merge", "--pool", str(pool_dir), "--target", "eth", "--method", "immp"]
     merge += ["--epochs", "1", "--batch-size", "512", "--max-neighbors", "4", "--no-progress"]

@@ -41,6 +41,10 @@ class QuotaExceededError(ServiceError):
     code = "quota_exceeded"
 
 
+class JobTimeLimitError(ServiceError):
+    code = "job_time_limit"
+
+
 class BodyTimeoutError(ServiceError):
     code = "body_timeout"
 

@@ -42,6 +42,8 @@ class Settings(BaseSettings):
     max_json_body_bytes: int = Field(default=8 * 1024 * 1024, gt=0)
     # Queued + running merge jobs one token may have at a time.
     max_active_jobs_per_token: int = Field(default=4, gt=0)
+    # Wall-clock seconds a merge job may run (per attempt) before it fails job_time_limit.
+    max_job_seconds: float = Field(default=3600.0, gt=0)
     # A body still arriving after this long is answered 408 (slow-client protection).
     body_timeout_seconds: float = Field(default=60.0, gt=0)
     # The largest backbone a checkpoint's config may describe, checked before it is built.

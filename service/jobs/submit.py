@@ -148,7 +148,12 @@ def _params(request: MergeJobIn) -> dict[str, Any]:
 
 
 def submit_job(
-    store: MetadataStore, executor: JobExecutor, request: MergeJobIn, *, owner_id: str | None
+    store: MetadataStore,
+    executor: JobExecutor,
+    request: MergeJobIn,
+    *,
+    owner_id: str | None,
+    max_seconds: float | None = None,
 ) -> MergeJobRecord:
     """Check everything a worker will need, then queue the job with its pool fixed by id."""
     params = _params(request)
@@ -170,6 +175,7 @@ def submit_job(
             "checkpoint_ids": [member.id for member in members],
             "theta0_checkpoint_id": init.id,
             "params": params,
+            "max_seconds": max_seconds,
         },
         owner_id=owner_id,
     )

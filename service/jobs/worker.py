@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import time
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import timedelta
 from typing import Any
@@ -21,6 +22,7 @@ from immp_core.device import resolve_device
 from immp_core.errors import ImmpError, OperationCancelledError
 from immp_core.merge import MergeResult, run_merge
 from immp_core.models.registry import architecture_class
+from service.errors import JobTimeLimitError
 from service.jobs.evaluation import evaluate_job
 from service.jobs.reporter import LOG_LINES_KEPT, JobReporter, now
 from service.stores.blobs import BlobStore, blob_store_for_url, sha256_hex
@@ -94,7 +96,7 @@ def run_job(store: MetadataStore, blobs: BlobStore, job_id: str, claim: JobClaim
                 inputs.splits["val"],
                 job.request["params"],
                 progress=lambda fraction, loss: reporter.progress(MERGE_SHARE * fraction, loss),
-                should_stop=reporter.should_stop,
+                should_stop=within_time_limit(reporter.should_stop, job.request),
                 device=resolve_device(None),
             )
             reporter.log(
@@ -149,6 +151,27 @@ def run_job(store: MetadataStore, blobs: BlobStore, job_id: str, claim: JobClaim
                 reporter.lines.append(line)
             reporter.lines.append(reporter.stamped(f"failed: internal error {type(exc).__name__}"))
             _fail(store, job_id, claim, reporter, f"internal_error: {type(exc).__name__}: {exc}")
+
+
+def within_time_limit(
+    should_stop: Callable[[], bool], request: dict[str, Any]
+) -> Callable[[], bool]:
+    """`should_stop`, raising JobTimeLimitError once the job's wall-clock limit has passed.
+
+    The limit (`max_seconds`, from IMMP_MAX_JOB_SECONDS at submission) counts from the
+    start of this attempt; jobs submitted before it existed have none.
+    """
+    limit = request.get("max_seconds")
+    if limit is None:
+        return should_stop
+    deadline = time.monotonic() + float(limit)
+
+    def check() -> bool:
+        if time.monotonic() > deadline:
+            raise JobTimeLimitError(f"the job ran past its wall-clock limit of {limit:g} s")
+        return should_stop()
+
+    return check
 
 
 def _fail(

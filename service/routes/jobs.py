@@ -40,7 +40,7 @@ def create_merge_job(
     """
     owned_dataset(store, token, body.target_dataset_id)
     check_job_quota(store, token, settings.max_active_jobs_per_token)
-    job = submit_job(store, executor, body, owner_id=token.id)
+    job = submit_job(store, executor, body, owner_id=token.id, max_seconds=settings.max_job_seconds)
     response.headers["Location"] = f"/merge-jobs/{job.id}"
     return MergeJobAccepted(id=job.id, status=job.status)
 

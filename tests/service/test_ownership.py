@@ -7,6 +7,7 @@ row changes; admins see everything. Only contributors and admins register checkp
 
 from __future__ import annotations
 
+import time
 from datetime import timedelta
 
 import pytest
@@ -174,3 +175,31 @@ def test_an_expired_token_is_refused(env) -> None:
     )
     states = {t["id"]: t["state"] for t in env.http.get("/admin/tokens", headers=env.admin).json()}
     assert states[record.id] == "expired"
+
+
+def test_a_job_past_its_wall_clock_limit_fails(service_with, tiny_models, upload_parts) -> None:
+    with service_with(max_job_seconds=0.001) as env:
+        ids = {}
+        for name, ckpt in (("init", tiny_models.theta0), ("eth", tiny_models.member("eth"))):
+            r = env.http.post("/checkpoints", headers=env.auth(), **upload_parts(ckpt))
+            ids[name] = r.json()["id"]
+        r = env.http.post(
+            "/datasets",
+            headers=env.auth(),
+            files={"file": ("thor1.csv", thor_table())},
+            data={"name": "thor", "fps": str(THOR_FPS)},
+        )
+        env.ids = {**ids, "dataset": r.json()["id"]}
+        r = env.http.post(
+            "/merge-jobs", headers=env.auth(), json=job_body(env, method="immp", epochs=500)
+        )
+        assert r.status_code == 202, r.text
+        path = f"/merge-jobs/{r.json()['id']}"
+        deadline = time.monotonic() + 300
+        while (job := env.http.get(path, headers=env.auth()).json())["status"] in (
+            "queued",
+            "running",
+        ):
+            assert time.monotonic() < deadline, job
+            time.sleep(0.5)
+        assert job["status"] == "failed" and job["error"].startswith("job_time_limit"), job

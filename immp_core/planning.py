@@ -116,16 +116,47 @@ def scenes_to_batch(scenes: Sequence[Scene]) -> tuple[Batch, np.ndarray, np.ndar
 def plan_world(model: Planner, scenes: Sequence[Scene]) -> np.ndarray:
     """(S, 12, 2) float64 world-frame plans, one per scene, 0.4 s apart."""
     batch, origin, heading = scenes_to_batch(scenes)
+    return world_plans(local_plans(model, batch), origin, heading)
+
+
+def local_plans(model: Planner, batch: Batch) -> np.ndarray:
+    """(B, 12, 2) float64 ego-frame plans of the model in eval mode, outside autograd."""
     was_training = model.training
     model.eval()
     try:
         with torch.no_grad():
-            local = model(batch).double().numpy()
+            return model(batch).double().numpy()
     finally:
         model.train(was_training)
+
+
+def world_plans(local: np.ndarray, origin: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    """Ego-frame plans mapped back to the world; SceneError if one is not finite."""
     plans = to_world(local, origin, heading)
     # Bounded inputs keep float32 finite; a model that still overflows must not answer null.
     bad = ~np.isfinite(plans).all(axis=(1, 2))
     if bad.any():
         raise SceneError(f"scenes[{int(np.argmax(bad))}]: the model's plan is not finite")
     return plans
+
+
+def concat_batches(batches: Sequence[Batch]) -> Batch:
+    """One batch of every scene of `batches`, in order, neighbours padded to the widest."""
+    width = max(batch.neighbor_past.shape[1] for batch in batches)
+
+    def widened(tensor: torch.Tensor) -> torch.Tensor:
+        missing = width - tensor.shape[1]
+        if missing == 0:
+            return tensor
+        padding = tensor.new_zeros((tensor.shape[0], missing, *tensor.shape[2:]))
+        return torch.cat([tensor, padding], dim=1)
+
+    return Batch(
+        ego_past=torch.cat([b.ego_past for b in batches]),
+        ego_past_mask=torch.cat([b.ego_past_mask for b in batches]),
+        ego_future=torch.cat([b.ego_future for b in batches]),
+        neighbor_past=torch.cat([widened(b.neighbor_past) for b in batches]),
+        neighbor_past_mask=torch.cat([widened(b.neighbor_past_mask) for b in batches]),
+        neighbor_future=torch.cat([widened(b.neighbor_future) for b in batches]),
+        neighbor_future_mask=torch.cat([widened(b.neighbor_future_mask) for b in batches]),
+    )

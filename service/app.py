@@ -9,12 +9,13 @@ from datetime import timedelta
 from fastapi import FastAPI
 
 from service import lifecycle
+from service.auth import known_tokens
 from service.auth_gate import AuthGateMiddleware
 from service.body_limit import BodyLimitMiddleware
 from service.docs import install_offline_docs
 from service.jobs.local import LocalExecutor
 from service.metrics import MetricsMiddleware, RequestMetrics
-from service.planning import ModelCache
+from service.planning import ModelCache, PlanService
 from service.problems import install_problem_handlers
 from service.routes import (
     admin,
@@ -61,6 +62,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         executor.start()
         yield
         executor.shutdown()
+        app.state.plan_service.batcher.close()
 
     app = FastAPI(
         title="IMMP Zoo",
@@ -78,6 +80,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.blob_store = blob_store
     app.state.executor = executor
     app.state.model_cache = ModelCache()
+    app.state.plan_service = PlanService(metadata_store, blob_store, app.state.model_cache)
+    app.state.known_tokens = known_tokens(metadata_store)
     app.state.request_metrics = RequestMetrics()
     # Added last is outermost: metrics also count the 413s of the body limit, and a body
     # is limited (and its token checked) before any of it is read.
@@ -87,7 +91,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         max_other_bytes=settings.max_json_body_bytes,
         timeout_seconds=settings.body_timeout_seconds,
     )
-    app.add_middleware(AuthGateMiddleware, store=metadata_store)
+    app.add_middleware(AuthGateMiddleware, store=metadata_store, known=app.state.known_tokens)
     app.add_middleware(MetricsMiddleware, metrics=app.state.request_metrics)
     install_problem_handlers(app)
     routers = (

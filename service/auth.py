@@ -13,10 +13,21 @@ import secrets
 from datetime import UTC, datetime, timedelta
 
 from service.errors import AuthError
+from service.fresh_cache import FreshCache
 from service.stores.metadata import MetadataStore
 from service.stores.records import Role, TokenRecord
 
 TOKEN_PREFIX = "immp_"
+# A token revoked through this process is refused at once (fresh_cache.py), one revoked
+# by another process within this long.
+TOKEN_TTL_SECONDS = 1.0
+MAX_CACHED_TOKENS = 1024
+
+KnownTokens = FreshCache[str, TokenRecord]  # secret sha256 -> its row, found tokens only
+
+
+def known_tokens(store: MetadataStore) -> KnownTokens:
+    return FreshCache(store, TOKEN_TTL_SECONDS, MAX_CACHED_TOKENS)
 
 
 def hash_secret(secret: str) -> str:
@@ -39,14 +50,21 @@ def ensure_token(store: MetadataStore, name: str, role: Role, secret: str) -> To
     return existing if existing is not None else store.add_token(name, role, hash_secret(secret))
 
 
-def authenticate(store: MetadataStore, secret: str | None) -> TokenRecord:
-    """The live token for a bearer secret, or AuthError (401)."""
+def authenticate(
+    store: MetadataStore, secret: str | None, known: KnownTokens | None = None
+) -> TokenRecord:
+    """The live token for a bearer secret, or AuthError (401); looked up in `known` first."""
     if not secret:
         raise AuthError(
             "this endpoint needs `Authorization: Bearer TOKEN` (make one with `immp token create`)",
             code="missing_token",
         )
-    token = store.find_token(hash_secret(secret))
+    digest = hash_secret(secret)
+    token = (
+        store.find_token(digest)
+        if known is None
+        else known.load(digest, lambda: store.find_token(digest))
+    )
     if token is None or token.revoked or is_expired(token):
         raise AuthError("the bearer token is unknown, revoked or expired", code="invalid_token")
     return token
@@ -72,3 +90,8 @@ def require_role(token: TokenRecord, role: Role) -> TokenRecord:
 def may_access(token: TokenRecord, owner_id: str | None) -> bool:
     """Whether `token` may read or change a row owned by `owner_id` (None: no user owns it)."""
     return token.role is Role.ADMIN or (owner_id is not None and owner_id == token.id)
+
+
+def is_known(known: KnownTokens, secret: str | None) -> bool:
+    """Whether `authenticate` can answer for `secret` from memory (no query to wait for)."""
+    return secret is not None and known.get(hash_secret(secret)) is not None

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 from typing import Annotated
 
+from anyio import to_thread
 from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from service.auth import authenticate, require_role
+from service.auth import KnownTokens, authenticate, is_known, require_role
 from service.auth_gate import TOKEN_STATE_KEY
 from service.settings import Settings
 from service.stores.blobs import BlobStore
@@ -39,27 +40,31 @@ BlobStoreDep = Annotated[BlobStore, Depends(get_blob_store)]
 Credentials = Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
 
 
-def get_user_token(
-    request: Request, store: MetadataStoreDep, credentials: Credentials
-) -> TokenRecord:
+async def get_user_token(request: Request, credentials: Credentials) -> TokenRecord:
+    # Async, so that a known token costs no thread hop; a lookup runs in a worker thread.
     # Requests with a body were authenticated from their headers already (auth_gate.py).
     checked = getattr(request.state, TOKEN_STATE_KEY, None)
     if isinstance(checked, TokenRecord):
         return checked
-    return authenticate(store, None if credentials is None else credentials.credentials)
+    store: MetadataStore = request.app.state.metadata_store
+    known: KnownTokens = request.app.state.known_tokens
+    secret = None if credentials is None else credentials.credentials
+    if is_known(known, secret):
+        return authenticate(store, secret, known)
+    return await to_thread.run_sync(authenticate, store, secret, known)
 
 
 UserToken = Annotated[TokenRecord, Depends(get_user_token)]
 
 
-def get_admin_token(token: UserToken) -> TokenRecord:
+async def get_admin_token(token: UserToken) -> TokenRecord:
     return require_role(token, Role.ADMIN)
 
 
 AdminToken = Annotated[TokenRecord, Depends(get_admin_token)]
 
 
-def get_contributor_token(token: UserToken) -> TokenRecord:
+async def get_contributor_token(token: UserToken) -> TokenRecord:
     return require_role(token, Role.CONTRIBUTOR)
 
 

@@ -1,4 +1,8 @@
-"""Serving merged models: an LRU cache of built planners by model id, and `/plan` itself."""
+"""Serving merged models: an LRU cache of built planners by model id, and `/plan` itself.
+
+A plan for a cached model and a fresh reference touches neither the database nor the
+blob store; the forward is batched with concurrent requests (service/plan_batcher.py).
+"""
 
 from __future__ import annotations
 
@@ -6,14 +10,22 @@ import threading
 from collections import OrderedDict
 from collections.abc import Sequence
 
+from anyio import to_thread
+
 from immp_core.checkpoints import load_checkpoint
 from immp_core.models.base import Planner
-from immp_core.planning import Scene, plan_world
+from immp_core.planning import Scene
+from service.fresh_cache import FreshCache
 from service.model_names import resolve_model
+from service.plan_batcher import PlanBatcher
 from service.stores.blobs import BlobStore
 from service.stores.metadata import MetadataStore
 
 DEFAULT_CACHE_SIZE = 8
+# A reference is followed at once after a write in this process, and within this long
+# after one by another process (an alias moved through another replica).
+REF_TTL_SECONDS = 1.0
+MAX_CACHED_REFS = 1024
 
 
 class ModelCache:
@@ -25,11 +37,17 @@ class ModelCache:
         self._lock = threading.Lock()
         self.loads = 0  # how often a model was built from its blob (tests and metrics read it)
 
-    def get(self, store: MetadataStore, blobs: BlobStore, model_id: str) -> Planner:
+    def cached(self, model_id: str) -> Planner | None:
         with self._lock:
             if model_id in self._models:
                 self._models.move_to_end(model_id)
                 return self._models[model_id]
+        return None
+
+    def get(self, store: MetadataStore, blobs: BlobStore, model_id: str) -> Planner:
+        cached = self.cached(model_id)
+        if cached is not None:
+            return cached
         # Built outside the lock: a slow load must not hold up plans of cached models.
         record = store.get_model(model_id)
         checkpoint = store.get_checkpoint(record.checkpoint_id)
@@ -43,17 +61,25 @@ class ModelCache:
         return model
 
 
-def plan(
-    store: MetadataStore,
-    blobs: BlobStore,
-    cache: ModelCache,
-    model_ref: str,
-    scenes: Sequence[Scene],
-) -> tuple[str, list[list[list[float]]]]:
-    """The model id `model_ref` names now, and its world-frame plans for `scenes`.
+class PlanService:
+    """`/plan`: model references resolved through a fresh cache, planners built once."""
 
-    An alias is resolved on every request (it may have moved); the cache is keyed by id.
-    """
-    model_id = resolve_model(store, model_ref).id
-    model = cache.get(store, blobs, model_id)
-    return model_id, plan_world(model, scenes).tolist()
+    def __init__(self, store: MetadataStore, blobs: BlobStore, models: ModelCache) -> None:
+        self.store = store
+        self.blobs = blobs
+        self.models = models
+        self.refs: FreshCache[str, str] = FreshCache(store, REF_TTL_SECONDS, MAX_CACHED_REFS)
+        self.batcher = PlanBatcher()
+
+    def _resolve(self, ref: str) -> str | None:
+        return self.refs.load(ref, lambda: resolve_model(self.store, ref).id)
+
+    async def plan(self, ref: str, scenes: Sequence[Scene]) -> tuple[str, list[list[list[float]]]]:
+        """The model id `ref` names now, and its world-frame plans for `scenes`."""
+        model_id = self.refs.get(ref) or await to_thread.run_sync(self._resolve, ref)
+        assert model_id is not None  # resolve_model raises rather than returning nothing
+        model = self.models.cached(model_id)
+        if model is None:
+            model = await to_thread.run_sync(self.models.get, self.store, self.blobs, model_id)
+        plans = await self.batcher.plan(model_id, model, scenes)
+        return model_id, plans.tolist()

@@ -10,7 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field, StrictFloat
 from immp_core import MAX_COORDINATE, OBS_STEPS
 from immp_core.planning import Scene
 from service import planning
-from service.deps import BlobStoreDep, MetadataStoreDep, UserToken
+from service.deps import UserToken
 
 MAX_SCENES = 256
 MAX_NEIGHBORS = 64
@@ -57,26 +57,20 @@ class PlanOut(BaseModel):
     )
 
 
-def get_model_cache(request: Request) -> planning.ModelCache:
-    cache: planning.ModelCache = request.app.state.model_cache
-    return cache
+async def get_plan_service(request: Request) -> planning.PlanService:
+    service: planning.PlanService = request.app.state.plan_service
+    return service
 
 
-ModelCacheDep = Annotated[planning.ModelCache, Depends(get_model_cache)]
+PlanServiceDep = Annotated[planning.PlanService, Depends(get_plan_service)]
 
 
 @router.post("/plan")
-def plan(
-    body: PlanIn,
-    store: MetadataStoreDep,
-    blobs: BlobStoreDep,
-    cache: ModelCacheDep,
-    _token: UserToken,
-) -> PlanOut:
+async def plan(body: PlanIn, service: PlanServiceDep, _token: UserToken) -> PlanOut:
     """Plan for every scene with a merged model (cached after its first use)."""
     scenes = [
         Scene(scene.ego_history, [neighbor.history for neighbor in scene.neighbors])
         for scene in body.scenes
     ]
-    model_id, plans = planning.plan(store, blobs, cache, body.model_id, scenes)
+    model_id, plans = await service.plan(body.model_id, scenes)
     return PlanOut(model_id=model_id, plans=plans)

@@ -68,7 +68,11 @@ class MetadataStore(ABC):
 
     Every method runs in its own transaction and returns records, so callers (routes,
     background jobs in other processes) never share a session or see an ORM row.
+    `writes` changes after every committed write made through this store object, so an
+    in-memory copy of a row (service/fresh_cache.py) knows when it may be stale.
     """
+
+    writes: int = 0
 
     # schema and health
     @abstractmethod

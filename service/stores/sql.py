@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import base64
 import binascii
+import itertools
 import json
 import os
 import secrets
@@ -27,7 +28,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import ArgumentError, IntegrityError
-from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy.orm import ORMExecuteState, Session, UOWTransaction, sessionmaker
 
 from service.errors import ConflictError, InvalidInputError, NotFoundError
 from service.stores.metadata import (
@@ -182,10 +183,26 @@ def _alias_record(row: ModelAliasRow) -> ModelAliasRecord:
     return ModelAliasRecord.model_validate(row, from_attributes=True)
 
 
+WROTE = "immp_wrote"  # Session.info key: the transaction changed rows
+
+
+def _mark_written(session: Session, _flush: UOWTransaction) -> None:
+    session.info[WROTE] = True
+
+
+def _mark_bulk_written(state: ORMExecuteState) -> None:
+    # UPDATE / DELETE statements change rows without a flush.
+    if state.is_update or state.is_delete:
+        state.session.info[WROTE] = True
+
+
 class SqlMetadataStore(MetadataStore):
     def __init__(self, engine: Engine) -> None:
         self.engine = engine
         self._sessions = sessionmaker(engine, expire_on_commit=False)
+        self._write_counter = itertools.count(1)  # next() is atomic: no write is lost
+        event.listen(self._sessions, "after_flush", _mark_written)
+        event.listen(self._sessions, "do_orm_execute", _mark_bulk_written)
 
     @classmethod
     def from_url(cls, url: str) -> SqlMetadataStore:
@@ -195,6 +212,9 @@ class SqlMetadataStore(MetadataStore):
     def _session(self) -> Iterator[Session]:
         with self._sessions.begin() as session:
             yield session
+        # Counted once committed: a reader that saw the old count read the old rows.
+        if session.info.pop(WROTE, False):
+            self.writes = next(self._write_counter)
 
     # schema and health
     def verify_schema(self, upgrade_command: str) -> None:

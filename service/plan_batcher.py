@@ -1,0 +1,105 @@
+"""Concurrent `/plan` requests for one model, planned together in one forward.
+
+Requests that arrive while a forward runs wait for it and then go through the next
+forward together (up to MAX_BATCH_SCENES scenes): one client pays no waiting time, many
+clients share forwards. Each request's scenes are checked and moved into their ego
+frames on their own, so a bad scene fails its own request only, and a scene's plan is
+the one it gets when planned alone. One worker thread runs every forward: the event loop
+never runs one, and concurrent requests never oversubscribe the torch threads.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from immp_core.data.batch import Batch
+from immp_core.models.base import Planner
+from immp_core.planning import (
+    Scene,
+    SceneError,
+    concat_batches,
+    local_plans,
+    scenes_to_batch,
+    world_plans,
+)
+
+MAX_BATCH_SCENES = 256
+
+Outcome = np.ndarray | Exception
+
+
+def plan_requests(model: Planner, requests: Sequence[Sequence[Scene]]) -> list[Outcome]:
+    """Per request its (S, 12, 2) world-frame plans, or the SceneError that refused it."""
+    outcomes: dict[int, Outcome] = {}
+    prepared: list[tuple[int, Batch, np.ndarray, np.ndarray]] = []
+    for index, scenes in enumerate(requests):
+        try:
+            prepared.append((index, *scenes_to_batch(scenes)))
+        except SceneError as error:
+            outcomes[index] = error
+    if prepared:
+        local = local_plans(model, concat_batches([batch for _, batch, _, _ in prepared]))
+        start = 0
+        for index, batch, origin, heading in prepared:
+            stop = start + len(batch)
+            try:
+                outcomes[index] = world_plans(local[start:stop], origin, heading)
+            except SceneError as error:
+                outcomes[index] = error
+            start = stop
+    return [outcomes[index] for index in range(len(requests))]
+
+
+class PlanBatcher:
+    def __init__(self, max_batch_scenes: int = MAX_BATCH_SCENES) -> None:
+        self.max_batch_scenes = max_batch_scenes
+        self.forwards = 0  # how many forwards ran (tests read it)
+        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="plan-forward")
+        self._waiting: dict[str, list[tuple[Sequence[Scene], asyncio.Future[np.ndarray]]]] = {}
+        self._drains: dict[str, asyncio.Task[None]] = {}
+
+    async def plan(self, model_id: str, model: Planner, scenes: Sequence[Scene]) -> np.ndarray:
+        """The world-frame plans of `scenes`; raises the SceneError of a bad scene."""
+        done: asyncio.Future[np.ndarray] = asyncio.get_running_loop().create_future()
+        self._waiting.setdefault(model_id, []).append((scenes, done))
+        if model_id not in self._drains:
+            self._drains[model_id] = asyncio.create_task(self._drain(model_id, model))
+        return await done
+
+    async def _drain(self, model_id: str, model: Planner) -> None:
+        loop = asyncio.get_running_loop()
+        try:
+            while waiting := self._waiting.pop(model_id, None):
+                taken, scenes = 0, 0
+                while taken < len(waiting) and (
+                    taken == 0 or scenes + len(waiting[taken][0]) <= self.max_batch_scenes
+                ):
+                    scenes += len(waiting[taken][0])
+                    taken += 1
+                batch, rest = waiting[:taken], waiting[taken:]
+                if rest:
+                    self._waiting[model_id] = rest + self._waiting.get(model_id, [])
+                requests = [request for request, _ in batch]
+                try:
+                    outcomes = await loop.run_in_executor(
+                        self._worker, plan_requests, model, requests
+                    )
+                except Exception as error:  # a model that fails fails the requests it had
+                    outcomes = [error] * len(batch)
+                self.forwards += 1
+                for (_, done), outcome in zip(batch, outcomes, strict=True):
+                    if done.done():  # the client went away
+                        continue
+                    if isinstance(outcome, Exception):
+                        done.set_exception(outcome)
+                    else:
+                        done.set_result(outcome)
+        finally:
+            del self._drains[model_id]
+
+    def close(self) -> None:
+        self._worker.shutdown(wait=False, cancel_futures=True)

@@ -2,9 +2,11 @@
 
 A merged-model stand-in (the GameTheoretic planner at the paper's hidden size 64) is
 registered in a fresh data directory, `immp serve` runs it in a child process on
-127.0.0.1, and real THÖR scenes are planned one scene per request. The same scenes go
-through `plan_world` in this process with the same number of threads. Printed: p50 / p99
-latency and throughput of both, and HTTP / in-process as ratios. Not a test.
+127.0.0.1, and real THÖR scenes are planned one scene per request, each client thread
+with its own connected ZooClient. The same scenes go through `plan_world` in this process
+with the same number of threads: one scene per call from as many threads, and (the
+target's baseline at 32 clients) batches of 32 scenes per forward. Printed: p50 / p99
+latency and throughput of each, and the two target ratios. Not a test.
 
     .venv/bin/python benchmarks/bench_plan.py [--requests 200]
 """
@@ -13,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -85,9 +88,12 @@ def percentile_ms(samples: list[float], q: float) -> float:
 
 
 def run_clients(
-    clients: int, requests: int, call: Callable[[int], None]
+    clients: int, requests: int, call: Callable[[int, int], None]
 ) -> tuple[list[float], float]:
-    """Per-call latencies and total wall time of `requests` calls spread over `clients` threads."""
+    """Per-call latencies and total wall time of `requests` calls spread over `clients` threads.
+
+    `call(client, i)` makes request `i` as client number `client`.
+    """
     latencies: list[float] = []
     lock = threading.Lock()
 
@@ -95,7 +101,7 @@ def run_clients(
         mine = []
         for i in range(index, requests, clients):
             start = time.perf_counter()
-            call(i)
+            call(index, i)
             mine.append(time.perf_counter() - start)
         with lock:
             latencies.extend(mine)
@@ -149,41 +155,52 @@ def main() -> None:
                 if time.monotonic() > deadline:
                     raise SystemExit("server did not start")
                 time.sleep(0.2)
-            local = threading.local()
+            # One ZooClient (one connection pool) per client thread, as robots would have,
+            # made and connected before the clock starts.
+            zoos = [ZooClient(url, token, timeout=60) for _ in range(max(CLIENTS))]
 
-            def over_http(i: int) -> None:
-                # One ZooClient (one connection pool) per client thread, as robots would.
-                if not hasattr(local, "zoo"):
-                    local.zoo = ZooClient(url, token, timeout=60)
-                local.zoo.plan(model_id, [scenes_json[i % len(scenes_json)]])
+            def over_http(client: int, i: int) -> None:
+                zoos[client].plan(model_id, [scenes_json[i % len(scenes_json)]])
 
             model = merged.build_model()
 
-            def in_process(i: int) -> None:
+            def in_process(_client: int, i: int) -> None:
                 plan_world(model, [scenes[i % len(scenes)]])
 
-            over_http(0)  # the server builds and caches the model on its first call
-            in_process(0)
+            for client in range(len(zoos)):
+                over_http(client, client)  # connects; the first also builds the model
+            in_process(0, 0)
             print(
-                f"torch threads {torch.get_num_threads()}, {args.requests} requests of 1 scene each"
+                f"torch threads {torch.get_num_threads()}, {args.requests} requests of 1 scene "
+                f"each, load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs"
             )
-            print(f"{'clients':>7s} {'path':>10s} {'p50 ms':>8s} {'p99 ms':>8s} {'req/s':>8s}")
+            print(f"{'clients':>7s} {'path':>18s} {'p50 ms':>8s} {'p99 ms':>8s} {'scenes/s':>9s}")
+            results = {}
             for clients in CLIENTS:
-                results = {}
                 for name, call in (("http", over_http), ("in-process", in_process)):
                     latencies, wall = run_clients(clients, args.requests, call)
-                    results[name] = (
+                    results[clients, name] = (
                         percentile_ms(latencies, 50),
                         percentile_ms(latencies, 99),
                         args.requests / wall,
                     )
-                    p50, p99, rate = results[name]
-                    print(f"{clients:7d} {name:>10s} {p50:8.2f} {p99:8.2f} {rate:8.1f}")
-                http, direct = results["http"], results["in-process"]
-                print(
-                    f"{clients:7d} {'http/in-proc':>10s} {http[0] / direct[0]:7.2f}x "
-                    f"{http[1] / direct[1]:7.2f}x {http[2] / direct[2]:7.2f}x"
-                )
+                    p50, p99, rate = results[clients, name]
+                    print(f"{clients:7d} {name:>18s} {p50:8.2f} {p99:8.2f} {rate:9.1f}")
+            batch = [scenes[i % len(scenes)] for i in range(max(CLIENTS))]
+            latencies, wall = run_clients(
+                1, args.requests // len(batch) + 1, lambda _c, _i: plan_world(model, batch)
+            )
+            batched_rate = len(latencies) * len(batch) / wall
+            p50, p99 = percentile_ms(latencies, 50), percentile_ms(latencies, 99)
+            name = f"in-process x{len(batch)}"
+            print(f"{max(CLIENTS):7d} {name:>18s} {p50:8.2f} {p99:8.2f} {batched_rate:9.1f}")
+            latency_ratio = results[1, "http"][0] / results[1, "in-process"][0]
+            throughput_ratio = results[max(CLIENTS), "http"][2] / batched_rate
+            print(f"1 client: http p50 / in-process p50 = {latency_ratio:.2f}x (target <= 2x)")
+            print(
+                f"{max(CLIENTS)} clients: http scenes/s / in-process batched scenes/s = "
+                f"{throughput_ratio:.2f} (target >= 0.50)"
+            )
         finally:
             server.terminate()
             server.wait(timeout=30)

@@ -32,7 +32,9 @@ def test_json_card_holds_members_weights_metrics_and_provenance(
     assert body["weights"]["by_member"] == {
         labels[checkpoint_id]: per_group for checkpoint_id, per_group in model["weights"].items()
     }
-    assert body["weights"]["groups"] == sorted({"ego", "surr", "inter", "else"})
+    # GameTheoretic merges stage by stage: the planner's four groups and the forecaster's three.
+    forecaster_groups = {f"forecaster/{group}" for group in ("surr", "inter", "else")}
+    assert body["weights"]["groups"] == sorted({"ego", "surr", "inter", "else"} | forecaster_groups)
     test = body["evaluation"]["target_test"]
     recorded = model["metrics"].get("target_test", model["metrics"])
     assert test["planners"]["merged"] == recorded["merged"]

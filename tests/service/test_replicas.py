@@ -36,7 +36,7 @@ def test_a_replica_killed_mid_job_loses_no_job_and_doubles_none(
         data_dir = tmp_path / "immp"  # both replicas share its blob folder
         settings = migrated_settings(data_dir, database_url)
         store = metadata_store_for_url(settings.db_url)
-        token, _ = create_token(store, "replicas", Role.USER)
+        token, _ = create_token(store, "replicas", Role.CONTRIBUTOR)  # it registers the pool
         auth = {"Authorization": f"Bearer {token}"}
         env = {"IMMP_DATABASE_URL": database_url, "IMMP_JOB_LEASE_SECONDS": str(LEASE_SECONDS)}
 

@@ -38,7 +38,11 @@ def test_a_replica_killed_mid_job_loses_no_job_and_doubles_none(
         store = metadata_store_for_url(settings.db_url)
         token, _ = create_token(store, "replicas", Role.CONTRIBUTOR)  # it registers the pool
         auth = {"Authorization": f"Bearer {token}"}
-        env = {"IMMP_DATABASE_URL": database_url, "IMMP_JOB_LEASE_SECONDS": str(LEASE_SECONDS)}
+        env = {
+            "IMMP_DATABASE_URL": database_url,
+            "IMMP_JOB_LEASE_SECONDS": str(LEASE_SECONDS),
+            "IMMP_MAX_ACTIVE_JOBS_PER_TOKEN": str(JOBS),  # one token submits every job
+        }
 
         a = spawn_server(data_dir, env=env)
         ids = []
@@ -59,6 +63,7 @@ def test_a_replica_killed_mid_job_loses_no_job_and_doubles_none(
             "target_dataset_id": r.json()["id"],
             "checkpoint_ids": ids[1:],
             "epochs": 2,
+            "finetune_epochs": 0,  # the default budget fine-tunes; two merge epochs suffice
         }
         job_ids = []
         for _ in range(JOBS):

@@ -46,10 +46,13 @@ def batch(samples: SampleSet) -> Batch:
     counts = samples.neighbor_counts
     gappy_ego = np.flatnonzero(~samples.ego_past_mask.all(1) & (counts > 0))
     offsets = samples.neighbor_offsets
-    partial = np.array([
-        i for i in range(len(samples))
-        if counts[i] > 1 and not samples.neighbor_past_mask[offsets[i]:offsets[i + 1]].all()
-    ])
+    partial = np.array(
+        [
+            i
+            for i in range(len(samples))
+            if counts[i] > 1 and not samples.neighbor_past_mask[offsets[i] : offsets[i + 1]].all()
+        ]
+    )
     chosen = np.unique(np.concatenate([gappy_ego[:3], partial[:5], [0, 1]]))
     assert len(gappy_ego) and len(partial)
     return collate(samples, chosen)
@@ -67,6 +70,7 @@ def random_model(name: str) -> Planner:
 
 def with_padding(batch: Batch, extra: int) -> Batch:
     """The same batch with `extra` more padded (all-absent) neighbour slots, junk inside."""
+
     def grow(tensor: torch.Tensor, fill: float | bool) -> torch.Tensor:
         shape = (tensor.shape[0], extra, *tensor.shape[2:])
         return torch.cat([tensor, torch.full(shape, fill, dtype=tensor.dtype)], dim=1)

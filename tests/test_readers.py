@@ -151,8 +151,11 @@ def _table_lines(header: str, agents: tuple[int, ...] = (-7, 4), steps: int = 12
     for frame in range(steps):
         for agent in agents:
             values = {
-                "frame": str(frame), "agent_id": str(agent), "x": f"{0.1 * frame + agent:.2f}",
-                "y": f"{-0.2 * frame:.2f}", "role": "robot" if agent == agents[0] else "human",
+                "frame": str(frame),
+                "agent_id": str(agent),
+                "x": f"{0.1 * frame + agent:.2f}",
+                "y": f"{-0.2 * frame:.2f}",
+                "role": "robot" if agent == agents[0] else "human",
             }
             lines.append(",".join(values[column] for column in header.split(",")))
     return lines
@@ -247,12 +250,21 @@ class Format:
             step, agent = divmod(row, 3)
             x, y = f"{0.3 * step:.2f}", f"{agent - 0.1 * step:.2f}"
             thor_time = f"{0.41 * step + 0.05 * agent:.2f}"
-            out.append({
-                "ethucy": [f"{10 * step}.0", f"{agent}.0", x, y],
-                "thor": [thor_time, str(1000 + agent), x, y, "0.7", "1.5"],
-                "sit": [str(step), "husky" if agent == 0 else "pedestrian", str(agent), x, y, "0"],
-                "table": [str(step), str(agent), x, y, "robot" if agent == 0 else "human"],
-            }[self.name])
+            out.append(
+                {
+                    "ethucy": [f"{10 * step}.0", f"{agent}.0", x, y],
+                    "thor": [thor_time, str(1000 + agent), x, y, "0.7", "1.5"],
+                    "sit": [
+                        str(step),
+                        "husky" if agent == 0 else "pedestrian",
+                        str(agent),
+                        x,
+                        y,
+                        "0",
+                    ],
+                    "table": [str(step), str(agent), x, y, "robot" if agent == 0 else "human"],
+                }[self.name]
+            )
         return out
 
     def text(self, rows: list[list[str]]) -> str:
@@ -268,16 +280,54 @@ class Format:
 
 
 FORMATS = [
-    Format("ethucy", read_ethucy, ("frame", "ped_id", "x", "y"), "\t", False,
-           "frame", "ped_id", "x", "y", None),
-    Format("thor", read_thor,
-           ("time_s", "person_id", "x_m", "y_m", "speed_m_s", "motion_angle_rad"), ",", False,
-           "time_s", "person_id", "x_m", "y_m", None),
-    Format("sit", read_sit, ("frame", "class", "id", "x", "y", "yaw"), " ", False,
-           "frame", "id", "x", "y", "class"),
-    Format("table", lambda path: read_table(path, 2.5, path.name),
-           ("frame", "agent_id", "x", "y", "role"), ",", True,
-           "frame", "agent_id", "x", "y", "role"),
+    Format(
+        "ethucy",
+        read_ethucy,
+        ("frame", "ped_id", "x", "y"),
+        "\t",
+        False,
+        "frame",
+        "ped_id",
+        "x",
+        "y",
+        None,
+    ),
+    Format(
+        "thor",
+        read_thor,
+        ("time_s", "person_id", "x_m", "y_m", "speed_m_s", "motion_angle_rad"),
+        ",",
+        False,
+        "time_s",
+        "person_id",
+        "x_m",
+        "y_m",
+        None,
+    ),
+    Format(
+        "sit",
+        read_sit,
+        ("frame", "class", "id", "x", "y", "yaw"),
+        " ",
+        False,
+        "frame",
+        "id",
+        "x",
+        "y",
+        "class",
+    ),
+    Format(
+        "table",
+        lambda path: read_table(path, 2.5, path.name),
+        ("frame", "agent_id", "x", "y", "role"),
+        ",",
+        True,
+        "frame",
+        "agent_id",
+        "x",
+        "y",
+        "role",
+    ),
 ]
 BY_NAME = {fmt.name: fmt for fmt in FORMATS}
 
@@ -307,6 +357,7 @@ def test_valid_rows_read_back(fmt: Format, tmp_path: Path) -> None:
 def _set(row: int, column: str, value: str) -> Callable[[Format, list[list[str]]], None]:
     def change(fmt: Format, rows: list[list[str]]) -> None:
         rows[row][fmt.column(getattr(fmt, column))] = value
+
     return change
 
 
@@ -322,18 +373,30 @@ VALUE_CASES = [
     ("agent-not-a-number", _set(5, "agent", "bob"), 5, "agent", "not a number: 'bob'"),
     ("agent-nan", _set(5, "agent", "nan"), 5, "agent", "not a finite number"),
     # Two problems: the earlier line is reported even though its column comes later.
-    ("earliest-line-wins", lambda fmt, rows: (_set(3, "y", "oops")(fmt, rows),
-                                              _set(9, "time", "oops")(fmt, rows)),
-     3, "y", "not a number: 'oops'"),
+    (
+        "earliest-line-wins",
+        lambda fmt, rows: (_set(3, "y", "oops")(fmt, rows), _set(9, "time", "oops")(fmt, rows)),
+        3,
+        "y",
+        "not a number: 'oops'",
+    ),
 ]
 
 
 @pytest.mark.parametrize("fmt", FORMATS, ids=lambda fmt: fmt.name)
-@pytest.mark.parametrize(("case", "change", "row", "column", "message"), VALUE_CASES,
-                         ids=[case[0] for case in VALUE_CASES])
+@pytest.mark.parametrize(
+    ("case", "change", "row", "column", "message"),
+    VALUE_CASES,
+    ids=[case[0] for case in VALUE_CASES],
+)
 def test_bad_value(
-    fmt: Format, case: str, change: Callable[[Format, list[list[str]]], None], row: int,
-    column: str, message: str, tmp_path: Path,
+    fmt: Format,
+    case: str,
+    change: Callable[[Format, list[list[str]]], None],
+    row: int,
+    column: str,
+    message: str,
+    tmp_path: Path,
 ) -> None:
     rows = fmt.rows()
     change(fmt, rows)
@@ -426,7 +489,7 @@ def test_blank_lines_keep_editor_line_numbers(fmt: Format, tmp_path: Path) -> No
     _set(6, "y", "oops")(fmt, rows)
     lines = fmt.text(rows).split("\n")
     # Two blank lines (one with spaces) just before data row 6.
-    lines[fmt.line(6) - 1:fmt.line(6) - 1] = ["", "   "]
+    lines[fmt.line(6) - 1 : fmt.line(6) - 1] = ["", "   "]
     error = _read_error(fmt, "\n".join(lines).encode(), tmp_path)
     assert (error.line, error.field) == (fmt.line(6) + 2, fmt.y)
 

@@ -16,18 +16,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
-import subprocess
-import sys
 import tempfile
 import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
 
-import httpx
 import numpy as np
 import torch
+from served import running_server
 
 from immp_core.checkpoints import Checkpoint, CheckpointMeta, checkpoint_to_bytes, read_header
 from immp_core.planning import Scene, plan_world
@@ -43,7 +40,6 @@ from service.stores.metadata import metadata_store_for_url
 from service.stores.records import NewModel, Role
 from service.stores.sql import create_sql_engine
 
-REPO = Path(__file__).resolve().parents[1]
 CLIENTS = (1, 32)
 
 
@@ -125,36 +121,7 @@ def main() -> None:
     scenes = [Scene(s["ego_history"], [n["history"] for n in s["neighbors"]]) for s in scenes_json]
     with tempfile.TemporaryDirectory() as tmp:
         model_id, token, merged = register_model(Path(tmp) / "immp")
-        with socket.socket() as sock:
-            sock.bind(("127.0.0.1", 0))
-            port = sock.getsockname()[1]
-        server = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "immp_core.cli",
-                "serve",
-                "--port",
-                str(port),
-                "--data-dir",
-                str(Path(tmp) / "immp"),
-            ],
-            cwd=REPO,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
-        url = f"http://127.0.0.1:{port}"
-        try:
-            deadline = time.monotonic() + 60
-            while True:
-                try:
-                    if httpx.get(f"{url}/readyz").status_code == 200:
-                        break
-                except httpx.TransportError:
-                    pass
-                if time.monotonic() > deadline:
-                    raise SystemExit("server did not start")
-                time.sleep(0.2)
+        with running_server(Path(tmp) / "immp") as url:
             # One ZooClient (one connection pool) per client thread, as robots would have,
             # made and connected before the clock starts.
             zoos = [ZooClient(url, token, timeout=60) for _ in range(max(CLIENTS))]
@@ -201,9 +168,6 @@ def main() -> None:
                 f"{max(CLIENTS)} clients: http scenes/s / in-process batched scenes/s = "
                 f"{throughput_ratio:.2f} (target >= 0.50)"
             )
-        finally:
-            server.terminate()
-            server.wait(timeout=30)
 
 
 if __name__ == "__main__":

@@ -28,10 +28,8 @@ def _immp(*args: str) -> str:
 
 
 @contextmanager
-def served(data_dir: Path) -> Iterator[ZooClient]:
-    """A client of `immp serve --data-dir data_dir` with a user token; the server stops after."""
-    _immp("db", "upgrade", "--data-dir", str(data_dir))
-    token = _immp("token", "create", "--data-dir", str(data_dir)).strip()
+def running_server(data_dir: Path) -> Iterator[str]:
+    """The URL of `immp serve --data-dir data_dir` on a free loopback port; it stops after."""
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
@@ -55,9 +53,20 @@ def served(data_dir: Path) -> Iterator[ZooClient]:
             if server.poll() is not None or time.monotonic() > deadline:
                 raise SystemExit(f"server did not start; see {data_dir / 'server.log'}")
             time.sleep(0.2)
-        with ZooClient(url, token, timeout=120, progress=False) as client:
-            yield client
+        yield url
     finally:
         server.terminate()
         server.wait(timeout=60)
         log.close()
+
+
+@contextmanager
+def served(data_dir: Path) -> Iterator[ZooClient]:
+    """A client of `immp serve --data-dir data_dir` with a user token; the server stops after."""
+    _immp("db", "upgrade", "--data-dir", str(data_dir))
+    token = _immp("token", "create", "--data-dir", str(data_dir)).strip()
+    with (
+        running_server(data_dir) as url,
+        ZooClient(url, token, timeout=120, progress=False) as client,
+    ):
+        yield client

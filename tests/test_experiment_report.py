@@ -56,6 +56,16 @@ def test_reports_are_written_in_table_layout(tmp_path: Path) -> None:
         assert [row["method"] for row in csv.DictReader(handle)] == ["immp", "ensemble_avg"]
 
 
+def test_a_folder_written_before_the_last_seed_says_it_is_partial(tmp_path: Path) -> None:
+    write_reports(_result(), tmp_path, command="immp experiment", wall_seconds=60, seeds_planned=3)
+    assert "**Partial: 2 of 3 seeds done" in (tmp_path / "results.md").read_text()
+    payload = json.loads((tmp_path / "results.json").read_text())
+    assert payload["complete"] is False and payload["seeds_planned"] == 3
+    write_reports(_result(), tmp_path, command="immp experiment", wall_seconds=60, seeds_planned=2)
+    assert "Partial" not in (tmp_path / "results.md").read_text()
+    assert json.loads((tmp_path / "results.json").read_text())["complete"] is True
+
+
 def test_weight_heatmap_is_a_png(tmp_path: Path) -> None:
     weights = {
         "crowdnav:best_ade": {"ego": 0.2, "surr": -0.1, "inter": 0.3, "else": 0.05},

@@ -130,6 +130,27 @@ def test_a_pool_per_seed_is_built_under_that_seed_and_feeds_only_it(
     assert sorted(result.source_val_ade_per_seed) == [0, 1]
 
 
+def test_the_result_is_handed_over_after_each_seed(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(runner, "sources_for", lambda target: [SOURCE])
+    monkeypatch.setattr(runner, "zero_shot_val_ade", lambda best, splits, device: {SOURCE: 1.0})
+    ran: list[int] = []
+    monkeypatch.setattr(runner, "_run_seed", lambda seed, *args: ran.append(seed))
+    handed: list[tuple[list[int], list[int]]] = []
+    runner.run_experiment(
+        "thor",
+        "gametheoretic",
+        [0, 1, 2],
+        tmp_path,
+        budget=TINY,
+        config={"hidden": 8},
+        on_seed_done=lambda result: handed.append((list(result.seeds), list(ran))),
+    )
+    # each hand-over comes after its seed ran and lists exactly the seeds done
+    assert handed == [([0], [0]), ([0, 1], [0, 1]), ([0, 1, 2], [0, 1, 2])]
+
+
 def test_domain_generalization_trains_on_its_seeds_pool_samples(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:

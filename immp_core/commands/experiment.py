@@ -17,7 +17,7 @@ from immp_core.experiment.budget import (
 )
 from immp_core.experiment.plots import plot_immp_ranking, plot_sample_plans, plot_weight_heatmap
 from immp_core.experiment.report import source_rankings, write_reports
-from immp_core.experiment.runner import run_experiment
+from immp_core.experiment.runner import ExperimentResult, run_experiment
 from immp_core.losses import IMITATION_LOSSES
 from immp_core.models.registry import architecture_class
 
@@ -102,7 +102,19 @@ def experiment(args: argparse.Namespace) -> int:
         print("immp: error: --seeds must be at least 1", file=sys.stderr)
         return 2
     granularities = ["module", *[g for g in (args.granularity or []) if g != "module"]]
-    result = run_experiment(
+    command = "immp " + shlex.join(sys.argv[1:])
+
+    def write_folder(result: ExperimentResult) -> None:
+        write_reports(
+            result,
+            args.out,
+            command=command,
+            wall_seconds=time.perf_counter() - started,
+            seeds_planned=args.seeds,
+        )
+        _plot(result, args)
+
+    run_experiment(
         args.target,
         args.arch,
         list(range(args.seeds)),
@@ -112,9 +124,14 @@ def experiment(args: argparse.Namespace) -> int:
         config={"imitation_loss": args.imitation_loss},
         device=args.device,
         pool_per_seed=args.pool_per_seed,
+        on_seed_done=write_folder,
     )
-    command = "immp " + shlex.join(sys.argv[1:])
-    write_reports(result, args.out, command=command, wall_seconds=time.perf_counter() - started)
+    print((args.out / "results.md").read_text())
+    return 0
+
+
+def _plot(result: ExperimentResult, args: argparse.Namespace) -> None:
+    """The folder's figures: seed 0's weights and test plans, the ranking of every seed."""
     immp_runs = [run for run in result.runs if run.method == "immp"]
     title = f"{args.target} / {args.arch}"
     if immp_runs and immp_runs[0].weights:
@@ -136,5 +153,3 @@ def experiment(args: argparse.Namespace) -> int:
         args.out / "plans.png",
         f"{title}: test plans (seed 0)",
     )
-    print((args.out / "results.md").read_text())
-    return 0

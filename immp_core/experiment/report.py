@@ -115,15 +115,25 @@ def _cell(row: dict[str, Any], metric: str) -> str:
 
 
 def write_reports(
-    result: ExperimentResult, out_dir: Path, *, command: str, wall_seconds: float
+    result: ExperimentResult,
+    out_dir: Path,
+    *,
+    command: str,
+    wall_seconds: float,
+    seeds_planned: int | None = None,
 ) -> list[dict[str, Any]]:
+    """The folder's tables; with fewer seeds done than `seeds_planned`, marked partial."""
     out_dir.mkdir(parents=True, exist_ok=True)
+    planned = len(result.seeds) if seeds_planned is None else seeds_planned
+    complete = len(result.seeds) >= planned
     rows = summarise(result)
     rankings = source_rankings(result.runs, result.source_val_ade_per_seed, result.architecture)
     payload = {
         "target": result.target,
         "architecture": result.architecture,
         "seeds": result.seeds,
+        "seeds_planned": planned,
+        "complete": complete,
         "sources": result.sources,
         "pool_members": result.pool_members,
         "budget": asdict(result.budget),
@@ -149,6 +159,15 @@ def write_reports(
     lines = [
         f"# {result.target} / {result.architecture}: target test split",
         "",
+        *(
+            []
+            if complete
+            else [
+                f"**Partial: {len(result.seeds)} of {planned} seeds done when this was "
+                "written; the run was still going.**",
+                "",
+            ]
+        ),
         f"Seeds {result.seeds}; sources {', '.join(result.sources)}; "
         f"pool of {len(result.pool_members)} checkpoints ({result.budget.pool}"
         + (

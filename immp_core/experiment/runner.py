@@ -69,7 +69,7 @@ class MethodRun:
 class ExperimentResult:
     target: str
     architecture: str
-    seeds: list[int]
+    seeds: list[int]  # the seeds whose every method has run
     sources: list[str]
     pool_members: list[str]
     budget: Budget
@@ -162,11 +162,14 @@ def run_experiment(
     config: dict[str, Any] | None = None,
     device: str | None = None,
     pool_per_seed: bool = False,
+    on_seed_done: Callable[[ExperimentResult], None] | None = None,
 ) -> ExperimentResult:
     """Every method of `METHODS` (+ IMMP at extra granularities) for each seed.
 
     `pool_per_seed` builds (or reuses) the pool of seed s in `pool_dir/seed-s` under seed
     s; otherwise every seed shares the pool in `pool_dir`, built under `POOL_SEED`.
+    `result.seeds` lists the seeds done so far; `on_seed_done` sees the result after
+    each one (the command writes its folder then, so a run cut short keeps its seeds).
     """
     target_device = resolve_device(device)
     # The rate IMMP will use, so the reports say it even when the backbone chose it.
@@ -199,7 +202,7 @@ def run_experiment(
     result = ExperimentResult(
         target,
         architecture,
-        list(seeds),
+        [],
         sources,
         member_labels(first.pool.members),
         budget,
@@ -232,8 +235,11 @@ def run_experiment(
         seed_pool = pool_for(seed)
         result.source_val_ade_per_seed[seed] = seed_pool.source_val_ade
         _run_seed(seed, seed_pool, splits, sources, budget, granularities, target_device, record)
-    result.pool_seconds = pool_seconds
-    result.pool_seeds = sorted(pools)
+        result.seeds.append(seed)
+        result.pool_seconds = pool_seconds
+        result.pool_seeds = sorted(pools)
+        if on_seed_done is not None:
+            on_seed_done(result)
     return result
 
 

@@ -17,7 +17,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from immp_core.errors import ImmpError
 
-CORE_VERBS = ("data", "pretrain", "pool", "merge", "experiment", "ranking")
+CORE_VERBS = ("data", "pretrain", "pool", "merge", "experiment", "ranking", "results")
 
 
 def build_parser() -> argparse.ArgumentParser:

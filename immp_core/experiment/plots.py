@@ -13,6 +13,7 @@ import numpy as np
 
 from immp_core.data.plots import plot_scenes
 from immp_core.data.samples import SampleSet
+from immp_core.experiment.comparison import BAR_PERCENT, REFERENCE, Setting
 from immp_core.merge.stages import weight_tables
 
 
@@ -87,6 +88,38 @@ def plot_immp_ranking(rankings: list[dict[str, Any]], out: Path, title: str) -> 
     if immp:
         plot_source_ranking(immp[0], out, f"{title} (seed {immp[0]['seed']})")
     return bool(immp)
+
+
+def plot_against_constant_velocity(settings: list[Setting], out: Path) -> None:
+    """Each method's test ADE change against constant velocity (%), one panel per setting,
+    the seeds' spread as error bars and the bar as a dashed line."""
+    fig, axes = plt.subplots(
+        1, len(settings), figsize=(4.2 * len(settings) + 1.5, 5.2), sharey=True, squeeze=False
+    )
+    labels = list(dict.fromkeys(r["label"] for s in settings for r in s.payload["summary"]))
+    positions = np.arange(len(labels))
+    for axis, setting in zip(axes[0], settings, strict=True):
+        rows = {row["label"]: row for row in setting.payload["summary"]}
+        reference = setting.rows[REFERENCE]["ade"]
+        changes = [
+            setting.change(rows[label]["method"], "ade") if label in rows else np.nan
+            for label in labels
+        ]
+        spread = [
+            100 * rows[label]["ade_std"] / reference if label in rows else 0 for label in labels
+        ]
+        colours = ["tab:green" if c <= -BAR_PERCENT else "tab:gray" for c in changes]
+        axis.barh(positions, changes, xerr=spread, color=colours, capsize=2)
+        axis.axvline(-BAR_PERCENT, color="tab:red", linestyle="--", linewidth=1)
+        axis.axvline(0, color="black", linewidth=0.8)
+        axis.set_title(f"{setting.name}\n({setting.seeds_text()})", fontsize=9)
+        axis.set_xlabel("test ADE vs constant velocity (%)")
+    axes[0][0].set_yticks(positions, labels)
+    axes[0][0].invert_yaxis()
+    fig.suptitle(f"Table 1: change against constant velocity (dashed: -{BAR_PERCENT:.0f} %)")
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
 
 
 def plot_sample_plans(test: SampleSet, plans: dict[str, np.ndarray], out: Path, title: str) -> None:

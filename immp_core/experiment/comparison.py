@@ -1,0 +1,138 @@
+"""Table 1 across experiment folders: every method beside constant velocity, per setting.
+
+Each `immp experiment` folder is one target and backbone; this puts their summaries side
+by side, each method's ADE and FDE as the mean over seeds with its change against
+constant velocity on the same test windows, and states the bar: IMMP + Finetune at least
+`BAR_PERCENT` below constant velocity and below every other method of inference cost x1.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from immp_core.errors import InvalidParameterError
+
+BAR_PERCENT = 5.0
+BAR_SEEDS = 3  # the bar is on the mean of this many seeds
+REFERENCE = "constant_velocity"
+CANDIDATE = "immp_finetune"
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One experiment folder: its name (target-backbone) and its results.json."""
+
+    name: str
+    payload: dict[str, Any]
+
+    @property
+    def rows(self) -> dict[str, dict[str, Any]]:
+        return {row["method"]: row for row in self.payload["summary"]}
+
+    def change(self, method: str, metric: str) -> float:
+        """`method`'s mean `metric` against constant velocity's, in percent."""
+        rows = self.rows
+        return 100.0 * (rows[method][metric] / rows[REFERENCE][metric] - 1.0)
+
+    def seeds_text(self) -> str:
+        seeds = self.payload["seeds"]
+        planned = self.payload.get("seeds_planned", len(seeds))
+        text = f"{len(seeds)} seed{'s' if len(seeds) != 1 else ''}"
+        if len(seeds) < planned:
+            text += f" of {planned} (partial)"
+        if len(self.payload.get("pool_seeds", [])) > 1:
+            text += ", a pool per seed"
+        return text
+
+    def spearman(self) -> float | None:
+        """Mean Spearman rho of module-level IMMP's summed weights over seeds (Fig. 3)."""
+        rhos = [
+            r["spearman"]
+            for r in self.payload.get("source_ranking", [])
+            if r["method"] == "immp" and r["spearman"] is not None
+        ]
+        return float(np.mean(rhos)) if rhos else None
+
+
+def load_setting(folder: Path) -> Setting:
+    path = folder / "results.json"
+    if not path.is_file():
+        raise InvalidParameterError(f"results: {path} does not exist (not an experiment folder)")
+    payload = json.loads(path.read_text())
+    if REFERENCE not in {row["method"] for row in payload.get("summary", [])}:
+        raise InvalidParameterError(f"results: {path} has no constant velocity row")
+    return Setting(f"{payload['target']}-{payload['architecture']}", payload)
+
+
+def _cell(setting: Setting, method: str, metric: str) -> str:
+    row = setting.rows.get(method)
+    if row is None:
+        return "-"
+    text = f"{row[metric]:.4f}"
+    if row["seeds"] > 1:
+        text += f" ± {row[f'{metric}_std']:.4f}"
+    if method != REFERENCE:
+        text += f" ({setting.change(method, metric):+.1f} %)"
+    return text
+
+
+def bar_verdict(setting: Setting) -> str:
+    """Whether IMMP + Finetune is `BAR_PERCENT` below CV (ADE and FDE) and below every
+    other x1 method on mean ADE; the rows that beat it, and by how much, where not."""
+    rows = setting.rows
+    if CANDIDATE not in rows:
+        return f"{setting.name}: no IMMP + Finetune row"
+    ade, fde = setting.change(CANDIDATE, "ade"), setting.change(CANDIDATE, "fde")
+    rivals = [
+        row
+        for method, row in rows.items()
+        if method not in (CANDIDATE, REFERENCE) and row["cost"] == 1
+        if row["ade"] <= rows[CANDIDATE]["ade"]
+    ]
+    met = ade <= -BAR_PERCENT and fde <= -BAR_PERCENT and not rivals
+    text = (
+        f"{setting.name} ({setting.seeds_text()}): IMMP + Finetune {ade:+.1f} % ADE, "
+        f"{fde:+.1f} % FDE against constant velocity"
+    )
+    if rivals:
+        text += "; at or below it on ADE: " + ", ".join(
+            f"{row['label']} ({row['ade']:.4f} against {rows[CANDIDATE]['ade']:.4f})"
+            for row in rivals
+        )
+    rho = setting.spearman()
+    if rho is not None:
+        text += f"; source ranking Spearman {rho:.2f}"
+    if not met:
+        return text + ": **bar missed**"
+    if len(setting.payload["seeds"]) < BAR_SEEDS:
+        return text + f": bar met on fewer than {BAR_SEEDS} seeds"
+    return text + ": **bar met**"
+
+
+def comparison_markdown(settings: list[Setting]) -> str:
+    """The side-by-side table, one ADE and one FDE column per setting, and the verdicts."""
+    methods: dict[str, str] = {}
+    for setting in settings:
+        for row in setting.payload["summary"]:
+            methods.setdefault(row["method"], row["label"])
+    header = " | ".join(f"{s.name} ADE | {s.name} FDE" for s in settings)
+    lines = [
+        "Target test split, mean ± std over seeds, metres; in brackets the change against "
+        "constant velocity on the same windows.",
+        "",
+        f"| Method | {header} |",
+        "|---|" + "---|---|" * len(settings),
+    ]
+    for method, label in methods.items():
+        cells = " | ".join(
+            f"{_cell(s, method, 'ade')} | {_cell(s, method, 'fde')}" for s in settings
+        )
+        lines.append(f"| {label} | {cells} |")
+    lines += ["", f"The bar ({BAR_PERCENT:.0f} % below constant velocity, best x1 row):", ""]
+    lines += [f"- {bar_verdict(s)}" for s in settings]
+    return "\n".join(lines) + "\n"

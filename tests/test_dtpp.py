@@ -123,7 +123,7 @@ def test_every_term_of_the_loss_reaches_its_module(batch: Batch):
     grads = {name: p.grad for name, p in model.named_parameters()}
     for head in ("tree.branch_head", "tree.child_head", "predictor.decoder.2", "cost.head.2"):
         assert grads[f"{head}.weight"].abs().sum() > 0, head
-    # The cross-entropy moves the base weights of every cost feature.
+    # The expected-error term moves the base weights of every cost feature.
     assert (grads["cost.base"].abs() > 0).all()
     assert len(COST_FEATURES) == grads["cost.base"].numel()
 
@@ -150,6 +150,29 @@ def test_collision_term_is_the_expected_chomp_cost_of_the_leaves(batch: Batch):
     expected = (torch.softmax(-tree.cost, -1) * per_leaf).sum(-1).mean()
     assert float(expected) > 0  # THÖR's neighbours do come within 0.8 m of some leaves
     torch.testing.assert_close(gap, (1.0 - model.config.collision_weight) * expected)
+
+
+def test_cost_term_is_the_expected_ade_of_the_leaves_under_the_scorer(batch: Batch):
+    model = random_dtpp()
+    doubled = Dtpp(replace(model.config, cost_weight=2 * model.config.cost_weight))
+    doubled.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        tree = model.grow(batch)
+        errors = (tree.leaves - batch.ego_future.unsqueeze(1)).norm(dim=-1).mean(-1)
+        expected = (torch.softmax(-tree.cost, -1) * errors).sum(-1).mean()
+        gap = doubled.eval().loss(batch, "planner") - model.loss(batch, "planner")
+    torch.testing.assert_close(gap, model.config.cost_weight * expected)
+
+
+def test_the_executed_leaf_is_imitated_beside_the_closest_one(batch: Batch):
+    model = random_dtpp({"cost_weight": 0.0, "prediction_weight": 0.0, "collision_weight": 0.0})
+    with torch.no_grad():
+        tree = model.grow(batch)
+        errors = (tree.leaves - batch.ego_future.unsqueeze(1)).norm(dim=-1).mean(-1)
+        closest = errors.min(-1).values.mean()
+        executed = (tree.plan - batch.ego_future).norm(dim=-1).mean()
+        assert float(executed) > float(closest)  # random scorer: not the closest leaf
+        torch.testing.assert_close(model.loss(batch, "planner"), closest + executed)
 
 
 def test_per_plan_chomp_costs_average_to_the_batch_cost(batch: Batch):

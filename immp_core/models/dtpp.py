@@ -28,8 +28,13 @@ the keep-keep leaf with zero residual and theta_0 plans exactly like constant ve
 Loss (`planner`, the only stage; prediction and plan train jointly like DIPP):
   imitation of the leaf closest to the ego's future (by ADE, chosen without gradient):
       trains the tree decoders winner-take-all, so the leaves spread over the modes;
-  + `cost_weight` x cross-entropy of softmax(-cost) over the leaves against that leaf
-      (DTPP's maximum-entropy cost learning with the closest leaf as the expert);
+  + imitation of the cheapest leaf, the plan that is executed;
+  + `cost_weight` x the expected ADE of the leaves under softmax(-cost): the cost learns
+      to put its minimum on the leaf of least expected error. (DTPP's maximum-entropy
+      learning, cross-entropy against the closest leaf as the expert, learns which leaf
+      is most likely the closest instead; with pedestrians' uncertain futures its
+      favourite was a far-off mode, and the cheapest leaf planned worse than constant
+      velocity on the sources' own val split: README, "DTPP's cost".)
   + `prediction_weight` x masked imitation of the neighbours' futures predicted under
       the closest leaf's branch (the branch the ego actually took);
   + `collision_weight` x the CHOMP cost (threshold 0.6 m, as the other backbones) of the
@@ -47,7 +52,6 @@ from typing import ClassVar
 
 import torch
 from torch import nn
-from torch.nn import functional
 
 from immp_core import PRED_STEPS, STEP_SECONDS
 from immp_core.data.batch import Batch
@@ -323,13 +327,14 @@ class Dtpp(Planner):
         check_stage(self, stage)
         tree = self.grow(batch)
         rows = torch.arange(len(batch), device=tree.leaves.device)
-        with torch.no_grad():
-            errors = _norm(tree.leaves - batch.ego_future.unsqueeze(1)).mean(-1)
-            closest = errors.argmin(dim=-1)  # (B,) the expert leaf
+        errors = _norm(tree.leaves - batch.ego_future.unsqueeze(1)).mean(-1)  # (B, L)
+        closest = errors.detach().argmin(dim=-1)  # (B,) the expert leaf
         imitation = imitation_loss(
             self.config.imitation_loss, tree.leaves[rows, closest], batch.ego_future
-        )
-        cost_learning = functional.cross_entropy(-tree.cost, closest)
+        ) + imitation_loss(self.config.imitation_loss, tree.plan, batch.ego_future)
+        scorer = torch.softmax(-tree.cost, dim=-1)
+        # The errors are constants here: the leaves learn the truth from the imitation terms.
+        expected_error = (scorer * errors.detach()).sum(-1).mean()
         branch = closest // len(MANOEUVRES)
         prediction = imitation_loss(
             self.config.imitation_loss,
@@ -340,10 +345,10 @@ class Dtpp(Planner):
         collisions = chomp_collision_costs(
             tree.leaves, batch.neighbor_future.unsqueeze(1), batch.neighbor_future_mask.unsqueeze(1)
         )  # (B, L)
-        collision = (torch.softmax(-tree.cost, dim=-1) * collisions).sum(-1).mean()
+        collision = (scorer * collisions).sum(-1).mean()
         return (
             imitation
-            + self.config.cost_weight * cost_learning
+            + self.config.cost_weight * expected_error
             + self.config.prediction_weight * prediction
             + self.config.collision_weight * collision
         )

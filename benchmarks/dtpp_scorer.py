@@ -1,0 +1,60 @@
+"""How well a DTPP checkpoint's learned cost picks among its leaves, on a real split.
+
+Prints the plan ADE of the cheapest leaf (what DTPP plans), of the best of its leaves
+for each sample (the oracle: what a perfect scorer would reach), of the leaves' mean
+under softmax(-cost), and of constant velocity on the same windows, each also as a ratio
+to constant velocity. A cheapest leaf far above the oracle means the leaves hold good
+plans that the scorer does not pick.
+Usage: python benchmarks/dtpp_scorer.py CHECKPOINT --domain zara2 [--split val]
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+
+from immp_core.baselines.constant_velocity import constant_velocity_plan
+from immp_core.checkpoints import load_checkpoint
+from immp_core.data.batch import iterate_batches
+from immp_core.data.domains import load_split
+from immp_core.models.dtpp import Dtpp
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("checkpoint", help="a DTPP checkpoint file (.safetensors)")
+    parser.add_argument("--domain", required=True)
+    parser.add_argument("--split", default="val", choices=("train", "val", "test"))
+    args = parser.parse_args()
+    model = load_checkpoint(args.checkpoint).build_model().eval()
+    if not isinstance(model, Dtpp):
+        parser.error(f"checkpoint: {args.checkpoint} is not a DTPP planner")
+    errors: dict[str, list[torch.Tensor]] = {
+        "cheapest leaf": [],
+        "oracle leaf": [],
+        "mean under softmax(-cost)": [],
+        "constant velocity": [],
+    }
+    with torch.no_grad():
+        for batch in iterate_batches(load_split(args.domain, args.split), 256):
+            tree = model.grow(batch)
+            truth = batch.ego_future
+
+            def ade(plan: torch.Tensor, truth: torch.Tensor = truth) -> torch.Tensor:
+                return (plan - truth).norm(dim=-1).mean(-1)
+
+            weights = torch.softmax(-tree.cost, dim=-1)[..., None, None]
+            errors["cheapest leaf"].append(ade(tree.plan))
+            errors["oracle leaf"].append(ade(tree.leaves, truth.unsqueeze(1)).min(-1).values)
+            errors["mean under softmax(-cost)"].append(ade((weights * tree.leaves).sum(1)))
+            errors["constant velocity"].append(ade(constant_velocity_plan(batch)))
+    means = {name: float(torch.cat(parts).mean()) for name, parts in errors.items()}
+    reference = means["constant velocity"]
+    print(f"{args.checkpoint} on {args.domain} {args.split}:")
+    for name, value in means.items():
+        print(f"  {name:<26} ADE {value:.4f}  ({value / reference:.3f}x constant velocity)")
+
+
+if __name__ == "__main__":
+    main()

@@ -32,8 +32,10 @@ def _folder(root: Path, target: str, ades: dict[str, tuple[float, int]], seeds: 
 def test_every_method_is_given_against_constant_velocity(tmp_path: Path) -> None:
     folder = _folder(tmp_path, "thor", {"target_only": (0.45, 1), "immp_finetune": (0.4, 1)}, 3)
     table = comparison_markdown([load_setting(folder)])
-    assert "| Target_Only | 0.4500 ± 0.0000 (-10.0 %) | 0.9000 ± 0.0000 (-10.0 %) |" in table
-    assert "(-20.0 %)" in table
+    ade, fde = table.split("| FDE |")
+    assert "| Target_Only | 0.4500 ± 0.0000 (-10.0 %) |" in ade
+    assert "| Target_Only | 0.9000 ± 0.0000 (-10.0 %) |" in fde
+    assert "| Immp_Finetune | 0.4000 ± 0.0000 (-20.0 %) |" in ade
 
 
 def test_the_bar_needs_five_percent_the_best_x1_row_and_three_seeds(tmp_path: Path) -> None:
@@ -59,7 +61,7 @@ def test_the_command_writes_the_table_and_the_plot(
     second = _folder(tmp_path, "zara2", {"immp_finetune": (0.49, 1)}, 2)
     out, plot = tmp_path / "table.md", tmp_path / "table.png"
     assert main(["results", str(first), str(second), "--out", str(out), "--plot", str(plot)]) == 0
-    assert "thor-dipp ADE" in out.read_text() and "zara2-dipp ADE" in out.read_text()
+    assert "| ADE | thor-dipp | zara2-dipp |" in out.read_text()
     assert out.read_text() == capsys.readouterr().out
     assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

@@ -115,24 +115,25 @@ def bar_verdict(setting: Setting) -> str:
 
 
 def comparison_markdown(settings: list[Setting]) -> str:
-    """The side-by-side table, one ADE and one FDE column per setting, and the verdicts."""
+    """One ADE and one FDE table (a column per setting), then the verdicts."""
     methods: dict[str, str] = {}
     for setting in settings:
         for row in setting.payload["summary"]:
             methods.setdefault(row["method"], row["label"])
-    header = " | ".join(f"{s.name} ADE | {s.name} FDE" for s in settings)
+    header = " | ".join(s.name for s in settings)
     lines = [
         "Target test split, mean ± std over seeds, metres; in brackets the change against "
         "constant velocity on the same windows.",
-        "",
-        f"| Method | {header} |",
-        "|---|" + "---|---|" * len(settings),
     ]
-    for method, label in methods.items():
-        cells = " | ".join(
-            f"{_cell(s, method, 'ade')} | {_cell(s, method, 'fde')}" for s in settings
-        )
-        lines.append(f"| {label} | {cells} |")
+    for metric in ("ade", "fde"):
+        lines += [
+            "",
+            f"| {metric.upper()} | {header} |",
+            "|---|" + "---|" * len(settings),
+        ]
+        for method, label in methods.items():
+            cells = " | ".join(_cell(s, method, metric) for s in settings)
+            lines.append(f"| {label} | {cells} |")
     lines += ["", f"The bar ({BAR_PERCENT:.0f} % below constant velocity, best x1 row):", ""]
     lines += [f"- {bar_verdict(s)}" for s in settings]
     return "\n".join(lines) + "\n"

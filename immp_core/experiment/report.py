@@ -164,7 +164,7 @@ def write_reports(
             if complete
             else [
                 f"**Partial: {len(result.seeds)} of {planned} seeds done when this was "
-                "written; the run was still going.**",
+                "written (the last seed rewrites this folder).**",
                 "",
             ]
         ),

@@ -65,17 +65,11 @@ def test_a_replica_killed_mid_job_loses_no_job_and_doubles_none(
             "epochs": 2,
             "finetune_epochs": 0,  # the default budget fine-tunes; two merge epochs suffice
         }
-        job_ids: list[str] = []
-
-        def submit(count: int) -> None:
-            for _ in range(count):
-                r = httpx.post(f"{a.url}/merge-jobs", headers=auth, json=body, timeout=60)
-                assert r.status_code == 202, r.text
-                job_ids.append(r.json()["id"])
-
-        # One job first, the rest once B is up: on a loaded machine B's start-up (torch
-        # import) outlasted all ten short jobs, and the kill below then had nothing to hit.
-        submit(1)
+        job_ids = []
+        for _ in range(JOBS):
+            r = httpx.post(f"{a.url}/merge-jobs", headers=auth, json=body, timeout=60)
+            assert r.status_code == 202, r.text
+            job_ids.append(r.json()["id"])
 
         def rows() -> list[dict]:
             return [store.get_job(job_id).model_dump(mode="json") for job_id in job_ids]
@@ -101,7 +95,6 @@ def test_a_replica_killed_mid_job_loses_no_job_and_doubles_none(
         assert after.attempts == 1 and (
             after.owner == live["owner"] or after.status is JobStatus.SUCCEEDED
         )
-        submit(JOBS - 1)
 
         # Both executors busy, A's job under way: kill A.
         jobs = wait(

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +31,7 @@ class Setting:
     name: str
     payload: dict[str, Any]
 
-    @property
+    @cached_property
     def rows(self) -> dict[str, dict[str, Any]]:
         return {row["method"]: row for row in self.payload["summary"]}
 

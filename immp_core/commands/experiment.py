@@ -65,7 +65,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--merge-lr", type=float, default=None, help="IMMP weight rate (default: the backbone's)"
     )
-    parser.add_argument("--finetune-lr", type=float, default=defaults.finetune_lr)
+    parser.add_argument(
+        "--finetune-lr",
+        type=float,
+        default=defaults.finetune_lr,
+        help="fine-tune rate of IMMP + Finetune and Domain Adaptation (default: each of "
+        "1e-3, 3e-4, 1e-4 from the same start, the best on target val kept)",
+    )
     parser.add_argument(
         "--imitation-loss",
         choices=sorted(IMITATION_LOSSES),

@@ -37,7 +37,9 @@ class Budget:
     # per seed and add a choice the paper does not make.
     merge_lr: float | None = None
     finetune_epochs: int = 15  # IMMP + fine-tune and domain adaptation
-    finetune_lr: float = 1e-3
+    # None: each rate of `merge.finetune.FINETUNE_LRS` from the same start, the best on
+    # target val kept, for IMMP + Finetune and Domain Adaptation alike.
+    finetune_lr: float | None = None
     patience: int = 6
     batch_size: int = 128
     pool: str = "all_metrics_epochs"  # which checkpoints of the pool the merges use

@@ -22,7 +22,7 @@ from immp_core.checkpoints import Checkpoint
 from immp_core.data.domains import load_split
 from immp_core.data.samples import SampleSet, concat
 from immp_core.experiment.budget import POOL_SEED, Budget
-from immp_core.merge.finetune import finetune
+from immp_core.merge.finetune import finetune_choosing_rate
 from immp_core.models.base import Planner
 from immp_core.pool import load_pool
 from immp_core.pretrain import pretrain_on_samples, source_train_samples
@@ -123,7 +123,7 @@ def finetuned_on_target(
     """A copy of `start` fine-tuned on the target (Domain Adaptation, IMMP + Finetune)."""
     adapted = type(start)(start.config)
     adapted.load_state_dict(start.state_dict())
-    finetune(
+    finetune_choosing_rate(
         adapted,
         train,
         val,

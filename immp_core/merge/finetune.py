@@ -1,4 +1,11 @@
-"""Ordinary fine-tuning of a planner's last stage on a target split, kept at its best val ADE."""
+"""Ordinary fine-tuning of a planner's last stage on a target split, kept at its best val ADE.
+
+The paper gives no fine-tuning rate. One fixed rate does not suit every start: on THÖR
+a merged GameTheoretic planner fine-tuned at 1e-3 was worse on target val after its
+first epoch and never recovered (so IMMP + Finetune kept the merge), while 1e-4 gained
+3 % on val and test. `finetune_choosing_rate` therefore tries each rate of
+`FINETUNE_LRS` from the same start and keeps the best state on target val.
+"""
 
 from __future__ import annotations
 
@@ -16,6 +23,8 @@ from immp_core.models.base import Planner
 # Halve the learning rate after this many epochs without a better validation plan ADE.
 PLATEAU_PATIENCE = 2
 PLATEAU_FACTOR = 0.5
+# The rates tried from the same start when none is given, largest first.
+FINETUNE_LRS = (1e-3, 3e-4, 1e-4)
 
 
 def finetune(
@@ -106,3 +115,55 @@ def finetune(
     for parameter in model.parameters():
         parameter.requires_grad_(True)
     return history
+
+
+def finetune_choosing_rate(
+    model: Planner,
+    train: SampleSet,
+    val: SampleSet,
+    *,
+    epochs: int,
+    lr: float | None,
+    patience: int,
+    batch_size: int = 128,
+    max_neighbors: int | None = None,
+    seed: int = 0,
+    device: torch.device | str = "cpu",
+    progress: Progress | None = None,
+) -> tuple[list[dict[str, Any]], float]:
+    """`finetune` at `lr`, or (None) at each of `FINETUNE_LRS` from the same start, keeping
+    the state with the best val plan ADE; returns the history of every run (each entry
+    names its `start_lr`) and the rate whose state was kept.
+
+    Every run has `epochs` of progress units; a run stopped early counts its rest as done.
+    """
+    rates = FINETUNE_LRS if lr is None else (lr,)
+    start = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    steps = -(-len(train) // batch_size)
+    first_unit = 0 if progress is None else progress.done
+    history: list[dict[str, Any]] = []
+    best: tuple[float, float, dict[str, torch.Tensor]] | None = None
+    for index, rate in enumerate(rates):
+        model.load_state_dict(start)
+        run = finetune(
+            model,
+            train,
+            val,
+            epochs=epochs,
+            lr=rate,
+            patience=patience,
+            batch_size=batch_size,
+            max_neighbors=max_neighbors,
+            seed=seed,
+            device=device,
+            progress=progress,
+        )
+        if progress is not None:
+            progress.skip_to(first_unit + (index + 1) * epochs * steps)
+        history.extend({**entry, "start_lr": rate} for entry in run)
+        score = min(entry["val_ade"] for entry in run)
+        if best is None or score < best[0]:
+            best = (score, rate, {k: v.detach().clone() for k, v in model.state_dict().items()})
+    assert best is not None  # `rates` is never empty
+    model.load_state_dict(best[2])
+    return history, best[1]

@@ -21,7 +21,12 @@ import torch
 
 from immp_core.errors import InvalidParameterError
 from immp_core.merge.context import MergeContext, MethodOutput
-from immp_core.merge.finetune import PLATEAU_FACTOR, PLATEAU_PATIENCE, finetune
+from immp_core.merge.finetune import (
+    FINETUNE_LRS,
+    PLATEAU_FACTOR,
+    PLATEAU_PATIENCE,
+    finetune_choosing_rate,
+)
 from immp_core.merge.registry import MAX_EPOCHS, MAX_LR, MergeMethod, MethodParameter, register
 from immp_core.merge.task_vectors import GRANULARITIES
 
@@ -70,10 +75,12 @@ class LearnedMerge(MergeMethod):
         MethodParameter(
             "finetune_lr",
             "float",
-            1e-3,
-            "Adam learning rate of fine-tuning",
+            None,
+            "Adam learning rate of fine-tuning (default: each of 1e-3, 3e-4, 1e-4 from the "
+            "merged start, the best on target val kept)",
             minimum=0.0,
             maximum=MAX_LR,
+            optional=True,
         ),
     )
 
@@ -95,7 +102,8 @@ class LearnedMerge(MergeMethod):
             optimizer, factor=PLATEAU_FACTOR, patience=PLATEAU_PATIENCE
         )
         steps = context.steps_per_epoch()
-        context.progress.plan((params["epochs"] + finetune_epochs) * steps)
+        rates = 1 if params["finetune_lr"] is not None else len(FINETUNE_LRS)
+        context.progress.plan((params["epochs"] + rates * finetune_epochs) * steps)
 
         criterion = context.criterion
         best_score = context.val_score(vectors.merge(weights.detach()))
@@ -154,7 +162,7 @@ class LearnedMerge(MergeMethod):
             before_finetune = parameters
             model = copy.deepcopy(context.model)
             model.load_state_dict(context.full_state(parameters))
-            tuned = finetune(
+            tuned, rate = finetune_choosing_rate(
                 model,
                 context.train,
                 context.val,
@@ -170,6 +178,7 @@ class LearnedMerge(MergeMethod):
             history.extend(tuned)
             parameters = {name: p.detach() for name, p in model.named_parameters()}
             selected["finetune_val_ade"] = min(entry["val_ade"] for entry in tuned)
+            selected["finetune_lr"] = rate
         report = {
             label: {group: float(best_weights[i, j]) for j, group in enumerate(vectors.groups)}
             for i, label in enumerate(context.labels)

@@ -414,6 +414,7 @@ def test_defaults_are_the_tuned_budget(module_service_env, pool) -> None:
     assert params == merge_method("immp").resolve({**tuned, "seed": 0})
     # The budget differs from the method's own defaults (it fine-tunes, among others).
     assert params["finetune_epochs"] > 0
+    assert params["finetune_lr"] is None  # the fine-tune's rate is chosen on target val
     assert params != merge_method("immp").resolve({"seed": 0})
     # A closed-form method takes the budget's batch size and its own defaults.
     body = {**body, "method": "ties"}

@@ -1,0 +1,80 @@
+"""What each fine-tune rate does to an IMMP merge of a real pool, on target val and test.
+
+Merges the pool for the target (IMMP, module level, the experiment budget without its
+fine-tune), then fine-tunes the merge at each rate of `FINETUNE_LRS` from the same
+start, as IMMP + Finetune does. Prints, per rate, the val ADE after every epoch until
+it stops early as the experiment's would, the best one and the test ADE of the state
+kept, beside the merge and constant velocity, and which rate target val chooses. Test
+ADE is printed to read, never used to choose.
+Usage: python benchmarks/finetune_rates.py --target thor --arch gametheoretic --pool-dir DIR
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import torch
+
+from immp_core.baselines.constant_velocity import constant_velocity_plan
+from immp_core.data.domains import load_domain, sources_for
+from immp_core.evaluate import evaluate
+from immp_core.experiment.budget import Budget
+from immp_core.experiment.runner import merge_pool
+from immp_core.merge import run_merge
+from immp_core.merge.finetune import FINETUNE_LRS, finetune
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--target", required=True)
+    parser.add_argument("--arch", required=True)
+    parser.add_argument("--pool-dir", type=Path, required=True, help="an experiment's pool")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    budget = Budget()
+    splits = load_domain(args.target)
+    pool = merge_pool(args.pool_dir, sources_for(args.target), budget)
+    params = {
+        **budget.merge_params("immp", args.arch),
+        "seed": args.seed,
+        "finetune_epochs": 0,
+    }
+    merged = run_merge("immp", pool.theta0, pool.members, splits["train"], splits["val"], params)
+
+    def merged_model() -> torch.nn.Module:
+        model = pool.theta0.build_model()
+        model.load_state_dict(merged.state)
+        return model
+
+    shown = ("val", "test")
+    cv = {split: evaluate(constant_velocity_plan, splits[split])["ade"] for split in shown}
+    start = {split: evaluate(merged_model(), splits[split])["ade"] for split in shown}
+    print(f"{args.target}/{args.arch}, seed {args.seed}: ADE val / test")
+    print(f"  constant velocity  {cv['val']:.4f} / {cv['test']:.4f}")
+    print(f"  IMMP (the start)   {start['val']:.4f} / {start['test']:.4f}")
+    best: tuple[float, float] | None = None
+    for lr in FINETUNE_LRS:
+        model = merged_model()
+        history = finetune(
+            model,
+            splits["train"],
+            splits["val"],
+            epochs=budget.finetune_epochs,
+            lr=lr,
+            patience=budget.patience,
+            batch_size=budget.batch_size,
+            seed=args.seed,
+        )
+        kept = min(entry["val_ade"] for entry in history)
+        test = evaluate(model, splits["test"])["ade"]
+        curve = " ".join(f"{entry['val_ade']:.3f}" for entry in history)
+        print(f"  fine-tune at {lr:g}: kept val {kept:.4f} / test {test:.4f}; val by epoch {curve}")
+        if best is None or kept < best[0]:
+            best = (kept, lr)
+    assert best is not None
+    print(f"target val chooses {best[1]:g}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,108 @@
+"""The fine-tune's rate is chosen on target val: each rate from the same start, best kept."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from immp_core.checkpoints import Checkpoint, CheckpointMeta
+from immp_core.data.domains import load_split
+from immp_core.data.samples import SampleSet
+from immp_core.evaluate import evaluate
+from immp_core.merge import finetune as finetune_module
+from immp_core.merge import run_merge
+from immp_core.merge.context import Progress
+from immp_core.merge.finetune import FINETUNE_LRS, finetune_choosing_rate
+from immp_core.pretrain import initial_checkpoint
+
+CONFIG = {"hidden": 8}
+# Far apart, so their runs end at clearly different val ADEs; the first one improves on
+# its start, so a second run not reset to that start would begin elsewhere.
+RATES = (1e-3, 3e-2)
+
+
+@pytest.fixture(scope="module")
+def splits() -> tuple[SampleSet, SampleSet]:
+    generator = np.random.default_rng(0)
+    train, val = load_split("thor", "train"), load_split("thor", "val")
+    return (
+        train.subset(np.sort(generator.choice(len(train), 128, replace=False))),
+        val.subset(np.sort(generator.choice(len(val), 64, replace=False))),
+    )
+
+
+def tuned(splits, rates, monkeypatch) -> tuple[float, float, list[dict]]:
+    """(kept val ADE, kept rate, history) of a rate-choosing fine-tune from theta_0."""
+    monkeypatch.setattr(finetune_module, "FINETUNE_LRS", rates)
+    model = initial_checkpoint("dipp", CONFIG, seed=0).build_model()
+    history, rate = finetune_choosing_rate(
+        model, *splits, epochs=3, lr=None, patience=3, batch_size=32
+    )
+    return evaluate(model, splits[1])["ade"], rate, history
+
+
+def test_every_rate_runs_from_the_same_start_and_the_best_on_val_is_kept(splits, monkeypatch):
+    kept, rate, history = tuned(splits, RATES, monkeypatch)
+    assert {entry["start_lr"] for entry in history} == set(RATES)
+    starts = [e["val_ade"] for e in history if e["epoch"] == 0]
+    assert len(starts) == len(RATES) and max(starts) - min(starts) < 1e-9
+    best = {r: min(e["val_ade"] for e in history if e["start_lr"] == r) for r in RATES}
+    assert abs(best[RATES[0]] - best[RATES[1]]) > 1e-3  # the choice matters here
+    assert rate == min(best, key=best.__getitem__)
+    assert kept == pytest.approx(min(best.values()), rel=1e-4)
+    # The order the rates are tried in does not decide which one is kept.
+    kept_reversed, rate_reversed, _ = tuned(splits, RATES[::-1], monkeypatch)
+    assert rate_reversed == rate and kept_reversed == pytest.approx(kept, rel=1e-6)
+
+
+def test_a_given_rate_is_the_only_one_tried(splits):
+    model = initial_checkpoint("dipp", CONFIG, seed=0).build_model()
+    history, rate = finetune_choosing_rate(
+        model, *splits, epochs=2, lr=5e-4, patience=2, batch_size=32
+    )
+    assert rate == 5e-4 and {entry["start_lr"] for entry in history} == {5e-4}
+
+
+def test_immp_jobs_choose_the_finetune_rate_unless_told(splits):
+    theta0 = initial_checkpoint("dipp", CONFIG, seed=0)
+    members = [
+        Checkpoint(
+            theta0.architecture,
+            theta0.config,
+            CheckpointMeta("planner", domain, "best_ade", None, {}, theta0.meta.theta0_sha256),
+            initial_checkpoint("dipp", CONFIG, seed=seed).state,
+        )
+        for seed, domain in ((1, "ethucy-wo-eth"), (2, "crowdnav"))
+    ]
+    seen: list[float] = []
+    chosen = run_merge(
+        "immp",
+        theta0,
+        members,
+        *splits,
+        {"epochs": 1, "finetune_epochs": 2, "batch_size": 32},
+        progress=lambda fraction, loss: seen.append(fraction),
+    )
+    starts = {e["start_lr"] for e in chosen.history if e["phase"] == "finetune"}
+    assert starts == set(FINETUNE_LRS)
+    assert chosen.lineage["selected"]["finetune_lr"] in FINETUNE_LRS
+    assert seen == sorted(seen) and seen[-1] == 1.0
+    told = run_merge(
+        "immp",
+        theta0,
+        members,
+        *splits,
+        {"epochs": 1, "finetune_epochs": 2, "batch_size": 32, "finetune_lr": 2e-3},
+    )
+    assert {e["start_lr"] for e in told.history if e["phase"] == "finetune"} == {2e-3}
+    assert told.lineage["selected"]["finetune_lr"] == 2e-3
+
+
+def test_progress_counts_every_rate(splits):
+    progress = Progress(None, None)
+    progress.plan(len(FINETUNE_LRS) * 2 * 4)  # 128 samples in batches of 32: 4 steps
+    model = initial_checkpoint("dipp", CONFIG, seed=0).build_model()
+    finetune_choosing_rate(
+        model, *splits, epochs=2, lr=None, patience=1, batch_size=32, progress=progress
+    )
+    assert progress.done == progress.total

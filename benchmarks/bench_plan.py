@@ -26,6 +26,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse
 import http.client
+import importlib.util
 import json
 import tempfile
 import threading
@@ -53,6 +54,14 @@ from service.stores.records import NewModel, Role
 from service.stores.sql import create_sql_engine
 
 CLIENTS = (1, 32)
+
+
+def server_http_stack() -> str:
+    """What uvicorn's `auto` picks in this interpreter (the server's): the C parser and
+    loop where installed, else h11 on asyncio."""
+    parser = "httptools" if importlib.util.find_spec("httptools") else "h11"
+    loop = "uvloop" if importlib.util.find_spec("uvloop") else "asyncio"
+    return f"{parser} on {loop}"
 
 
 def register_model(data_dir: Path) -> tuple[str, str, Checkpoint]:
@@ -194,7 +203,8 @@ def measure(
     print(
         f"torch threads {torch.get_num_threads()}, {requests} requests of 1 scene each, "
         f"OMP_WAIT_POLICY={os.environ['OMP_WAIT_POLICY']}, "
-        f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs"
+        f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs, "
+        f"server HTTP parser {server_http_stack()}"
     )
     print(
         f"{'clients':>7s} {'path':>18s} {'p50 ms':>8s} {'p99 ms':>8s} {'scenes/s':>9s} "

@@ -15,6 +15,7 @@ from immp_core.checkpoints import Checkpoint, CheckpointMeta
 from immp_core.commands import pretrain as pretrain_command
 from immp_core.data.domains import load_split
 from immp_core.errors import IncompatibleCheckpointsError
+from immp_core.experiment import training_baselines
 from immp_core.experiment.budget import POOL_SEED, Budget
 from immp_core.experiment.runner import build_pool, merge_pool
 from immp_core.experiment.training_baselines import generalization_samples
@@ -138,3 +139,40 @@ def test_pool_without_forecaster_checkpoints_is_refused(staged_pool: Path) -> No
         )
     # Still readable for a merge: its members plan, and carry their forecaster.
     assert len(load_pool(staged_pool).members) == 3
+
+
+def test_domain_generalization_is_kept_beside_the_pool_under_its_key(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    theta0 = initial_checkpoint("dipp", {"hidden": 8}, seed=0)
+    budget = Budget(pretrain_epochs=1, max_source_samples=32, batch_size=32)
+
+    def generalized(seed: int) -> dict[str, torch.Tensor]:
+        model = training_baselines.domain_generalization(
+            theta0, ["eth"], seed=seed, budget=budget, device=torch.device("cpu"), pool_dir=tmp_path
+        )
+        return model.state_dict()
+
+    first = generalized(0)
+    kept = list((tmp_path / training_baselines.GENERALIZATION_DIR).iterdir())
+    assert [path.suffix for path in kept] == [".safetensors"]
+    trained: list[str] = []
+    original = training_baselines._trained_from_theta0
+    monkeypatch.setattr(
+        training_baselines,
+        "_trained_from_theta0",
+        lambda *args, **kwargs: trained.append(kwargs["seed"]) or original(*args, **kwargs),
+    )
+    again = generalized(0)  # loaded, not trained
+    assert trained == [] and all(torch.equal(first[k], again[k]) for k in first)
+    other = generalized(1)  # another seed is another model
+    assert trained == [1] and any(not torch.equal(first[k], other[k]) for k in first)
+    assert len(list((tmp_path / training_baselines.GENERALIZATION_DIR).iterdir())) == 2
+    # A different budget or source list is another key.
+    key = training_baselines.generalization_key
+    base = key(theta0, ["eth"], seed=0, pool_seed=0, budget=budget)
+    assert base != key(theta0, ["eth"], seed=0, pool_seed=1, budget=budget)
+    assert base != key(theta0, ["eth", "hotel"], seed=0, pool_seed=0, budget=budget)
+    assert base != key(
+        theta0, ["eth"], seed=0, pool_seed=0, budget=Budget(pretrain_epochs=2, batch_size=32)
+    )

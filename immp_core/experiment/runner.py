@@ -1,7 +1,8 @@
 """Run every method of Table 1 for one target and backbone, over seeds, on the target TEST split.
 
 By default the checkpoint pool is built once per target (seed 0, the shared theta_0) and
-reused by every seed and method; it is never rebuilt when it already holds a source.
+reused by every seed and method; it is never rebuilt when it already holds a source, and
+each seed's Domain Generalization model is kept beside it for a rerun to load.
 Seeds vary batch order and what trains from theta_0 (target only, DG, DA, merges,
 fine-tunes). With `pool_per_seed` each seed builds its own pool under its own seed (its
 theta_0, source subsets and pre-merging), so the spread over seeds includes the pool's.
@@ -149,6 +150,7 @@ class SeedPool:
     pool: Pool  # the members the merges use
     per_source_best: list[Checkpoint]  # each source's best-ADE planner (ensembles, Fig. 3)
     source_val_ade: dict[str, float]
+    directory: Path | None = None  # where it lies (Domain Generalization is kept beside it)
 
 
 def run_experiment(
@@ -195,6 +197,7 @@ def run_experiment(
                 merge_pool(directory, sources, budget),
                 best,
                 zero_shot_val_ade(best, splits, target_device),
+                directory,
             )
         return pools[pool_seed]
 
@@ -264,7 +267,13 @@ def _run_seed(
 
     started = now()
     generalized = training_baselines.domain_generalization(
-        pool.theta0, sources, seed=seed, pool_seed=seed_pool.seed, budget=budget, device=device
+        pool.theta0,
+        sources,
+        seed=seed,
+        pool_seed=seed_pool.seed,
+        budget=budget,
+        device=device,
+        pool_dir=seed_pool.directory,
     )
     record("domain_generalization", "Domain Generalization", seed, generalized, 1, started)
     started = now()

@@ -9,16 +9,25 @@ keep their best epoch on a validation split:
   pool's members are selected on those); it never sees the target.
 - Domain Adaptation fine-tunes the DG model on the target train split, selected on
   target val.
+
+Domain Generalization is the costliest row (every source's samples, every stage), and
+it never sees the target, so its model is kept beside the pool (`GENERALIZATION_DIR`)
+under a key of everything it depends on; a rerun with the same pool, seed and budget
+loads it instead of training again.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
+import os
 import tempfile
 from collections.abc import Sequence
+from pathlib import Path
 
 import torch
 
-from immp_core.checkpoints import Checkpoint
+from immp_core.checkpoints import Checkpoint, load_checkpoint, save_checkpoint, state_sha256
 from immp_core.data.domains import load_split
 from immp_core.data.samples import SampleSet, concat
 from immp_core.experiment.budget import POOL_SEED, Budget
@@ -38,8 +47,8 @@ def _trained_from_theta0(
     seed: int,
     budget: Budget,
     device: torch.device,
-) -> Planner:
-    """The best-on-val ADE model of a pre-merging-style run from theta_0."""
+) -> Checkpoint:
+    """The best-on-val ADE checkpoint of a pre-merging-style run from theta_0."""
     with tempfile.TemporaryDirectory() as pool_dir:
         pretrain_on_samples(
             theta0.architecture,
@@ -55,8 +64,7 @@ def _trained_from_theta0(
             device=device,
             progress=True,
         )
-        best = load_pool(pool_dir, selections=["best_ade"]).last_stage_members()[0]
-    return best.build_model()
+        return load_pool(pool_dir, selections=["best_ade"]).last_stage_members()[0]
 
 
 def target_only(
@@ -77,7 +85,7 @@ def target_only(
         seed=seed,
         budget=budget,
         device=device,
-    )
+    ).build_model()
 
 
 def generalization_samples(
@@ -89,6 +97,28 @@ def generalization_samples(
     return train, concat([load_split(domain, "val") for domain in sources])
 
 
+# Where beside a pool the Domain Generalization models are kept, one file per key.
+GENERALIZATION_DIR = "domain-generalization"
+
+
+def generalization_key(
+    theta0: Checkpoint, sources: Sequence[str], *, seed: int, pool_seed: int, budget: Budget
+) -> str:
+    """Everything a Domain Generalization model depends on, hashed."""
+    fields = {
+        "architecture": theta0.architecture,
+        "config": theta0.config,
+        "theta0": state_sha256(theta0.state),
+        "sources": sorted(sources),
+        "pool_seed": pool_seed,
+        "seed": seed,
+        "max_source_samples": budget.max_source_samples,
+        "epochs": budget.pretrain_epochs,
+        "batch_size": budget.batch_size,
+    }
+    return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:32]
+
+
 def domain_generalization(
     theta0: Checkpoint,
     sources: Sequence[str],
@@ -97,9 +127,15 @@ def domain_generalization(
     pool_seed: int = POOL_SEED,
     budget: Budget,
     device: torch.device,
+    pool_dir: Path | None = None,
 ) -> Planner:
+    """The DG model, loaded from beside `pool_dir` when an earlier run kept it."""
+    key = generalization_key(theta0, sources, seed=seed, pool_seed=pool_seed, budget=budget)
+    kept = None if pool_dir is None else pool_dir / GENERALIZATION_DIR / f"{key}.safetensors"
+    if kept is not None and kept.is_file():
+        return load_checkpoint(kept).build_model()
     train, val = generalization_samples(sources, budget, pool_seed)
-    return _trained_from_theta0(
+    best = _trained_from_theta0(
         theta0,
         "sources",
         train,
@@ -109,6 +145,12 @@ def domain_generalization(
         budget=budget,
         device=device,
     )
+    if kept is not None:
+        kept.parent.mkdir(parents=True, exist_ok=True)
+        partial = kept.with_suffix(".partial")
+        save_checkpoint(partial, best)
+        os.replace(partial, kept)  # a run stopped mid-write leaves no half file under the key
+    return best.build_model()
 
 
 def finetuned_on_target(

@@ -10,8 +10,9 @@ too, and ZooClient's httpx costs several times the server's own work per request
 process with the same number of threads: one scene per call from as many threads, and
 (the target's baseline at 32 clients) batches of 32 scenes per forward. Both sides run
 with OMP_WAIT_POLICY=PASSIVE, as every `immp` verb does. Printed: p50 / p99 latency and
-throughput of each, the CPU time per request of the server and of this process for the
-HTTP rows, and the two target ratios, both from this one run. Not a test.
+throughput of each, the CPU time per request of the server and of this process and the
+mean scenes per server forward (its /metrics) for the HTTP rows, and the two target
+ratios, both from this one run. Not a test.
 
     .venv/bin/python benchmarks/bench_plan.py [--requests 200]
 """
@@ -31,6 +32,7 @@ import json
 import tempfile
 import threading
 import time
+import urllib.request
 from collections.abc import Callable
 from pathlib import Path
 from urllib.parse import urlsplit
@@ -126,6 +128,18 @@ class ThinClient:
         return dict(json.loads(data))
 
 
+def forward_totals(url: str) -> tuple[float, float]:
+    """(scenes, forwards) the server's /plan forwards have carried so far (/metrics)."""
+    with urllib.request.urlopen(f"{url}/metrics", timeout=30) as response:
+        text = response.read().decode()
+    series = {
+        line.split(" ")[0]: float(line.split(" ")[1])
+        for line in text.splitlines()
+        if line.startswith("immp_plan_forward_scenes_")
+    }
+    return series["immp_plan_forward_scenes_sum"], series["immp_plan_forward_scenes_count"]
+
+
 def percentile_ms(samples: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(samples) * 1e3, q))
 
@@ -208,21 +222,28 @@ def measure(
     )
     print(
         f"{'clients':>7s} {'path':>18s} {'p50 ms':>8s} {'p99 ms':>8s} {'scenes/s':>9s} "
-        f"{'server CPU ms/req':>18s} {'client CPU ms/req':>18s}"
+        f"{'server CPU ms/req':>18s} {'client CPU ms/req':>18s} {'scenes/forward':>14s}"
     )
     results = {}
     paths = (("http", over_http), ("http ZooClient", over_zoo_client), ("in-process", in_process))
     for clients in CLIENTS:
         for name, call in paths:
             server_cpu, client_cpu = server.cpu_seconds(), time.process_time()
+            carried, forwards = forward_totals(server.url)
             latencies, wall = run_clients(clients, requests, call)
             server_cpu, client_cpu = (
                 (server.cpu_seconds() - server_cpu) / requests * 1e3,
                 (time.process_time() - client_cpu) / requests * 1e3,
             )
+            carried_now, forwards_now = forward_totals(server.url)
+            per_forward = (carried_now - carried) / max(forwards_now - forwards, 1)
             p50, p99 = percentile_ms(latencies, 50), percentile_ms(latencies, 99)
             results[clients, name] = p50, requests / wall
-            cpu = "" if name == "in-process" else f" {server_cpu:18.3f} {client_cpu:18.3f}"
+            cpu = (
+                ""
+                if name == "in-process"
+                else f" {server_cpu:18.3f} {client_cpu:18.3f} {per_forward:14.1f}"
+            )
             print(f"{clients:7d} {name:>18s} {p50:8.2f} {p99:8.2f} {requests / wall:9.1f}{cpu}")
     batch = [scenes[i % len(scenes)] for i in range(max(CLIENTS))]
     started = time.process_time()

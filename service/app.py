@@ -75,9 +75,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.blob_store = blob_store
     app.state.executor = executor
     app.state.model_cache = ModelCache()
-    app.state.plan_service = PlanService(metadata_store, blob_store, app.state.model_cache)
-    app.state.known_tokens = known_tokens(metadata_store)
     app.state.request_metrics = RequestMetrics()
+    app.state.plan_service = PlanService(
+        metadata_store,
+        blob_store,
+        app.state.model_cache,
+        on_forward=app.state.request_metrics.plan_forward_scenes.observe,
+    )
+    app.state.known_tokens = known_tokens(metadata_store)
     # Added last is outermost: metrics also count the 413s of the body limit, and a body
     # is limited (and its token checked) before any of it is read.
     app.add_middleware(

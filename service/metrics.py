@@ -1,4 +1,5 @@
-"""Prometheus request counts and latencies by route template and status."""
+"""Prometheus request counts and latencies by route template and status, and how many
+scenes each `/plan` forward carried (whether concurrent requests share forwards)."""
 
 from __future__ import annotations
 
@@ -30,6 +31,12 @@ class RequestMetrics:
             "immp_http_request_duration_seconds",
             "Time to answer an HTTP request",
             ("method", "route"),
+            registry=self.registry,
+        )
+        self.plan_forward_scenes = Histogram(
+            "immp_plan_forward_scenes",
+            "Scenes planned together in one /plan forward (concurrent requests batched)",
+            buckets=(1, 2, 4, 8, 16, 32, 64, 128, 256),
             registry=self.registry,
         )
 

@@ -11,7 +11,7 @@ never runs one, and concurrent requests never oversubscribe the torch threads.
 from __future__ import annotations
 
 import asyncio
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -61,8 +61,13 @@ def plan_requests(model: Planner, requests: Sequence[Sequence[Scene]]) -> list[O
 
 
 class PlanBatcher:
-    def __init__(self, max_batch_scenes: int = MAX_BATCH_SCENES) -> None:
+    def __init__(
+        self,
+        max_batch_scenes: int = MAX_BATCH_SCENES,
+        on_forward: Callable[[int], None] | None = None,
+    ) -> None:
         self.max_batch_scenes = max_batch_scenes
+        self.on_forward = on_forward  # told the scene count of every forward (/metrics)
         self.forwards = 0  # how many forwards ran (tests read it)
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="plan-forward")
         self._waiting: dict[str, list[tuple[Sequence[Scene], asyncio.Future[np.ndarray]]]] = {}
@@ -97,6 +102,8 @@ class PlanBatcher:
                 except Exception as error:  # a model that fails fails the requests it had
                     outcomes = [error] * len(batch)
                 self.forwards += 1
+                if self.on_forward is not None:
+                    self.on_forward(scenes)
                 for (_, done), outcome in zip(batch, outcomes, strict=True):
                     if done.done():  # the client went away
                         continue

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import threading
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 from anyio import to_thread
 
@@ -64,12 +64,18 @@ class ModelCache:
 class PlanService:
     """`/plan`: model references resolved through a fresh cache, planners built once."""
 
-    def __init__(self, store: MetadataStore, blobs: BlobStore, models: ModelCache) -> None:
+    def __init__(
+        self,
+        store: MetadataStore,
+        blobs: BlobStore,
+        models: ModelCache,
+        on_forward: Callable[[int], None] | None = None,
+    ) -> None:
         self.store = store
         self.blobs = blobs
         self.models = models
         self.refs: FreshCache[str, str] = FreshCache(store, REF_TTL_SECONDS, MAX_CACHED_REFS)
-        self.batcher = PlanBatcher()
+        self.batcher = PlanBatcher(on_forward=on_forward)
 
     def _resolve(self, ref: str) -> str | None:
         return self.refs.load(ref, lambda: resolve_model(self.store, ref).id)

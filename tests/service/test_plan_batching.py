@@ -76,7 +76,8 @@ def test_one_forward_for_concurrent_requests_changes_no_plan(architecture, thor_
 
 def test_batches_hold_at_most_max_batch_scenes(thor_scenes) -> None:
     model = build("gametheoretic", CONFIGS["gametheoretic"])
-    batcher = PlanBatcher(max_batch_scenes=4)
+    sizes: list[int] = []
+    batcher = PlanBatcher(max_batch_scenes=4, on_forward=sizes.append)
 
     async def concurrently() -> list[np.ndarray]:
         return await asyncio.gather(
@@ -87,7 +88,7 @@ def test_batches_hold_at_most_max_batch_scenes(thor_scenes) -> None:
         outcomes = asyncio.run(concurrently())
     finally:
         batcher.close()
-    assert batcher.forwards == 3  # 4 + 4 + 2 scenes
+    assert batcher.forwards == 3 and sizes == [4, 4, 2]
     alone = np.concatenate([plan_world(model, [as_scene(s)]) for s in thor_scenes[:10]])
     np.testing.assert_allclose(np.concatenate(outcomes), alone, rtol=0, atol=PLAN_ROUNDING_M)
 
@@ -117,6 +118,15 @@ def test_concurrent_http_plans_equal_one_at_a_time(
         assert got["model_id"] == expected["model_id"] == model_id
         np.testing.assert_allclose(got["plans"], expected["plans"], rtol=0, atol=PLAN_ROUNDING_M)
     assert sum(status == 200 for status, _ in alone) == len(bodies) - 1
+    # /metrics counts the scenes of every forward (at most one forward per request).
+    series = {
+        line.split(" ")[0]: float(line.split(" ")[1])
+        for line in env.http.get("/metrics").text.splitlines()
+        if line.startswith("immp_plan_forward_scenes_")
+    }
+    scenes_sent = 4 * sum(len(body["scenes"]) for body in bodies)
+    assert series["immp_plan_forward_scenes_sum"] == scenes_sent
+    assert 0 < series["immp_plan_forward_scenes_count"] <= 4 * len(bodies)
 
 
 def test_a_revoked_token_is_refused_by_the_next_plan(

@@ -4,7 +4,9 @@ Prints the plan ADE of the cheapest leaf (what DTPP plans), of the best of its l
 for each sample (the oracle: what a perfect scorer would reach), of the leaves' mean
 under softmax(-cost), and of constant velocity on the same windows, each also as a ratio
 to constant velocity. A cheapest leaf far above the oracle means the leaves hold good
-plans that the scorer does not pick.
+plans that the scorer does not pick. Also printed: how often each leaf is the cheapest
+(leaf 0 is keep-keep, constant velocity plus its learned corrections); a cost that always
+picks one leaf makes the tree a single residual planner.
 Usage: python benchmarks/dtpp_scorer.py CHECKPOINT --domain zara2 [--split val]
 """
 
@@ -36,6 +38,7 @@ def main() -> None:
         "mean under softmax(-cost)": [],
         "constant velocity": [],
     }
+    cheapest: list[torch.Tensor] = []
     with torch.no_grad():
         for batch in iterate_batches(load_split(args.domain, args.split), 256):
             tree = model.grow(batch)
@@ -46,6 +49,7 @@ def main() -> None:
 
             weights = torch.softmax(-tree.cost, dim=-1)[..., None, None]
             errors["cheapest leaf"].append(ade(tree.plan))
+            cheapest.append(tree.cost.argmin(dim=-1))
             errors["oracle leaf"].append(ade(tree.leaves, truth.unsqueeze(1)).min(-1).values)
             errors["mean under softmax(-cost)"].append(ade((weights * tree.leaves).sum(1)))
             errors["constant velocity"].append(ade(constant_velocity_plan(batch)))
@@ -54,6 +58,15 @@ def main() -> None:
     print(f"{args.checkpoint} on {args.domain} {args.split}:")
     for name, value in means.items():
         print(f"  {name:<26} ADE {value:.4f}  ({value / reference:.3f}x constant velocity)")
+    picks = torch.cat(cheapest)
+    leaves, counts = picks.unique(return_counts=True)
+    shares = ", ".join(
+        f"leaf {leaf}: {count / len(picks):.1%}"
+        for leaf, count in sorted(
+            zip(leaves.tolist(), counts.tolist(), strict=True), key=lambda pair: -pair[1]
+        )
+    )
+    print(f"  cheapest leaf over {len(picks)} windows: {shares}")
 
 
 if __name__ == "__main__":

@@ -9,6 +9,9 @@ sides differ in how the process's allocator keeps memory:
 
 - ours: the step as training runs it, each batch padded to its largest neighbourhood;
   the planner in training mode keeps freed memory in the process (`immp_core.memory`);
+  a stage trained on a frozen one (GameTheoretic's planner) reads the frozen forecaster's
+  output from its batches (`Planner.frozen_forecasts`, computed once per sample set
+  before the clock, as training computes it once per stage, not per step);
 - today: the same step with glibc's malloc left as it was, as training ran before;
 - reference layout: every sample padded to 150 neighbours with every padded row run
   through the LSTMs, as the reference authors' models compute, glibc's malloc as theirs.
@@ -48,6 +51,7 @@ from immp_core.data.domains import load_split
 from immp_core.device import resolve_device
 from immp_core.errors import ImmpError
 from immp_core.models import layers
+from immp_core.models.base import Planner
 from immp_core.models.registry import architectures
 from immp_core.pretrain import initial_checkpoint
 
@@ -109,14 +113,30 @@ class Setup:
     device: str
 
 
-def build_batches(setup: Setup) -> list[Batch]:
-    """`setup.count` seeded batches of the domain's train split, on the device."""
+def build_batches(setup: Setup, stage: str, forecasts_of: Planner | None) -> list[Batch]:
+    """`setup.count` seeded batches of the domain's train split, on the device; with
+    `forecasts_of`, carrying that planner's frozen forecasts for `stage` (if it has any)."""
     samples = load_split(setup.domain, "train")
-    order = np.random.default_rng(0).permutation(len(samples))
     size = setup.batch_size
-    chunks = [order[i * size : (i + 1) * size] for i in range(setup.count)]
+    order = np.random.default_rng(0).permutation(len(samples))[: setup.count * size]
+    samples = samples.subset(order)  # the same batches; frozen forecasts for these only
     # Neighbourhoods beyond 150 do not fit the reference layout; every side keeps the nearest.
-    return [collate(samples, c, max_neighbors=REFERENCE_AGENTS).to(setup.device) for c in chunks]
+    forecasts = (
+        None
+        if forecasts_of is None
+        else forecasts_of.frozen_forecasts(
+            samples, stage, batch_size=size, max_neighbors=REFERENCE_AGENTS, device=setup.device
+        )
+    )
+    return [
+        collate(
+            samples,
+            np.arange(i * size, min((i + 1) * size, len(samples))),
+            max_neighbors=REFERENCE_AGENTS,
+            neighbor_forecast=forecasts,
+        ).to(setup.device)
+        for i in range(setup.count)
+    ]
 
 
 @dataclass(frozen=True)
@@ -125,20 +145,22 @@ class SideSpec:
 
     dense: bool  # the reference layout: 150 agents, every padded row through the LSTMs
     keeps_memory: bool  # training mode's allocator setting, as ours
+    frozen_forecasts: bool  # batches carry a frozen stage's output, as ours
 
 
 SIDES = {
-    "ours": SideSpec(dense=False, keeps_memory=True),
-    "today": SideSpec(dense=False, keeps_memory=False),
-    "reference layout": SideSpec(dense=True, keeps_memory=False),
+    "ours": SideSpec(dense=False, keeps_memory=True, frozen_forecasts=True),
+    "today": SideSpec(dense=False, keeps_memory=False, frozen_forecasts=False),
+    "reference layout": SideSpec(dense=True, keeps_memory=False, frozen_forecasts=False),
 }
 
 
 class Side:
     """One way of running a step: its own copy of theta_0 and Adam, its clocks and losses."""
 
-    def __init__(self, arch: str, stage: str, batches: list[Batch], spec: SideSpec) -> None:
-        self.model = initial_checkpoint(arch, seed=0).build_model().to(batches[0].ego_past.device)
+    def __init__(self, arch: str, stage: str, setup: Setup, spec: SideSpec) -> None:
+        self.model = initial_checkpoint(arch, seed=0).build_model().to(setup.device)
+        batches = build_batches(setup, stage, self.model if spec.frozen_forecasts else None)
         # The planner's train() also keeps freed memory in the process; today's did not.
         (self.model.train if spec.keeps_memory else nn.Module.train.__get__(self.model))()
         trainable = set(self.model.stage_parameters(stage))
@@ -218,7 +240,7 @@ def side_process(
     """A side in its own process: builds itself, then runs each step index it is sent."""
     if setup.threads:
         torch.set_num_threads(setup.threads)
-    side = Side(arch, stage, build_batches(setup), spec)
+    side = Side(arch, stage, setup, spec)
     conn.send(side.step_flops(0))
     while (index := conn.recv()) is not None:
         side.step(index, timed=index >= warmup)
@@ -316,7 +338,7 @@ def main() -> None:
     except ImmpError as exc:
         sys.exit(f"bench_train: {exc.message}")
     setup = Setup(args.domain, args.batch_size, args.warmup + args.steps, args.threads, str(device))
-    batches = build_batches(setup)
+    batches = build_batches(setup, "", None)
     widths = [b.neighbor_past.shape[1] for b in batches]
     real = float(np.mean([b.neighbor_mask.sum(1).float().mean().item() for b in batches]))
     peak = sgemm_peak(device)

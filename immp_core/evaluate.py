@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -20,13 +21,16 @@ def evaluate(
     batch_size: int = 256,
     max_neighbors: int | None = None,
     device: str | torch.device = "cpu",
+    neighbor_forecast: np.ndarray | None = None,
 ) -> dict[str, float]:
     """{"ade","fde","cr","mr","jerk"} of `model` on `samples`, in eval mode without gradients.
 
     `model` is a planner (an `nn.Module`: moved to `device`, put in eval mode and
     returned to its previous mode afterwards) or a plain function from a Batch to a
     (B, 12, 2) plan, such as `constant_velocity_plan`. With `max_neighbors`, CR
-    counts only the neighbours each batch keeps (the nearest ones).
+    counts only the neighbours each batch keeps (the nearest ones). `neighbor_forecast`:
+    a frozen forecaster's output for `samples` (`Planner.frozen_forecasts`, same
+    `max_neighbors`), which the batches carry.
     """
     was_training = isinstance(model, nn.Module) and model.training
     if isinstance(model, nn.Module):
@@ -34,7 +38,12 @@ def evaluate(
     accumulator = MetricAccumulator()
     try:
         with torch.no_grad():
-            for batch in iterate_batches(samples, batch_size, max_neighbors=max_neighbors):
+            for batch in iterate_batches(
+                samples,
+                batch_size,
+                max_neighbors=max_neighbors,
+                neighbor_forecast=neighbor_forecast,
+            ):
                 batch = batch.to(device)
                 accumulator.update(model(batch), batch)
     finally:

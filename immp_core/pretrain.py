@@ -177,12 +177,27 @@ def pretrain_on_samples(
         bar = tqdm(
             range(1, counts[stage] + 1), desc=f"{domain} {stage}", disable=not progress, leave=True
         )
+        # An earlier, frozen stage's output, computed once per stage (or None).
+        train_forecasts, val_forecasts = (
+            model.frozen_forecasts(
+                samples, stage, batch_size=batch_size, max_neighbors=None, device=target
+            )
+            for samples in (train, val)
+        )
         for epoch in bar:
-            train_loss = _train_epoch(model, stage, train, batch_size, shuffler, optimizer, target)
-            val_loss = _mean_loss(model, stage, val, batch_size, target)
+            train_loss = _train_epoch(
+                model, stage, train, batch_size, shuffler, optimizer, target, train_forecasts
+            )
+            val_loss = _mean_loss(model, stage, val, batch_size, target, val_forecasts)
             scheduler.step(val_loss)
             if final:
-                metrics = evaluate(model, val, batch_size=batch_size, device=target)
+                metrics = evaluate(
+                    model,
+                    val,
+                    batch_size=batch_size,
+                    device=target,
+                    neighbor_forecast=val_forecasts,
+                )
                 selections = BEST_SELECTIONS
             else:
                 metrics = {"ade": _stage_ade(model, stage, val, batch_size, target)}
@@ -241,10 +256,13 @@ def _train_epoch(
     shuffler: np.random.Generator,
     optimizer: torch.optim.Optimizer,
     device: torch.device,
+    forecasts: np.ndarray | None,
 ) -> float:
     model.train()
     total = torch.zeros((), device=device)
-    for batch in iterate_batches(train, batch_size, shuffle=True, generator=shuffler):
+    for batch in iterate_batches(
+        train, batch_size, shuffle=True, generator=shuffler, neighbor_forecast=forecasts
+    ):
         batch = batch.to(device)
         loss = model.loss(batch, stage)
         optimizer.zero_grad(set_to_none=True)
@@ -256,12 +274,17 @@ def _train_epoch(
 
 
 def _mean_loss(
-    model: Planner, stage: str, samples: SampleSet, batch_size: int, device: torch.device
+    model: Planner,
+    stage: str,
+    samples: SampleSet,
+    batch_size: int,
+    device: torch.device,
+    forecasts: np.ndarray | None,
 ) -> float:
     model.eval()
     total = torch.zeros((), device=device)
     with torch.no_grad():
-        for batch in iterate_batches(samples, batch_size):
+        for batch in iterate_batches(samples, batch_size, neighbor_forecast=forecasts):
             total += model.loss(batch.to(device), stage) * len(batch)
     return float(total) / len(samples)
 

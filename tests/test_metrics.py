@@ -90,7 +90,7 @@ def test_accumulator_does_not_depend_on_batching():
     whole.update(plan, batch)
     split = MetricAccumulator()
     for rows in (slice(0, 1), slice(1, 3)):
-        part = Batch(**{k: v[rows] for k, v in vars(batch).items()})
+        part = Batch(**{k: v[rows] for k, v in vars(batch).items() if v is not None})
         split.update(plan[rows], part)
     assert split.result() == pytest.approx(whole.result())
 

@@ -1,4 +1,9 @@
-"""Batches: samples as tensors, neighbours padded to the largest neighbourhood in the batch."""
+"""Batches: samples as tensors, neighbours padded to the largest neighbourhood in the batch.
+
+A batch can also carry the neighbours' forecasts of a frozen forecaster
+(`neighbor_forecast`), computed once per sample set by `Planner.frozen_forecasts`, so a
+stage trained on top of a frozen one does not recompute the frozen part every step.
+"""
 
 from __future__ import annotations
 
@@ -22,6 +27,8 @@ class Batch:
     neighbor_past_mask: torch.Tensor  # (B, K, 8) bool
     neighbor_future: torch.Tensor  # (B, K, 12, 2) targets and collision terms only
     neighbor_future_mask: torch.Tensor  # (B, K, 12) bool
+    # (B, K, 12, 2) a frozen forecaster's output for these neighbours, or None: computed
+    neighbor_forecast: torch.Tensor | None = None
 
     @property
     def neighbor_mask(self) -> torch.Tensor:
@@ -32,11 +39,15 @@ class Batch:
         return int(self.ego_past.shape[0])
 
     def to(self, device: torch.device | str) -> Batch:
-        return Batch(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
+        values = {f.name: getattr(self, f.name) for f in fields(self)}
+        # An absent `neighbor_forecast` stays absent.
+        return Batch(**{name: v.to(device) for name, v in values.items() if v is not None})
 
 
-def collate(samples: SampleSet, indices: np.ndarray, max_neighbors: int | None = None) -> Batch:
-    """A batch of `samples[indices]`; K = the largest neighbourhood among them (at least 1).
+def neighbor_slots(
+    samples: SampleSet, indices: np.ndarray, max_neighbors: int | None = None
+) -> np.ndarray:
+    """(B, K) the neighbour row of `samples` in each slot of `collate`'s batch; -1 is padding.
 
     With `max_neighbors`, each sample keeps its nearest neighbours at the last observed
     step (absent ones last), which bounds the cost on very crowded scenes.
@@ -47,11 +58,7 @@ def collate(samples: SampleSet, indices: np.ndarray, max_neighbors: int | None =
     if max_neighbors is not None:
         counts = np.minimum(counts, max_neighbors)
     width = max(1, int(counts.max()) if len(counts) else 1)
-    size = len(indices)
-    past = np.zeros((size, width, samples.neighbor_past.shape[1], 2), np.float32)
-    past_mask = np.zeros((size, width, samples.neighbor_past.shape[1]), bool)
-    future = np.zeros((size, width, samples.neighbor_future.shape[1], 2), np.float32)
-    future_mask = np.zeros((size, width, samples.neighbor_future.shape[1]), bool)
+    slots = np.full((len(indices), width), -1, np.int64)
     for row, (start, count) in enumerate(zip(starts, counts, strict=True)):
         if count == 0:
             continue
@@ -60,18 +67,45 @@ def collate(samples: SampleSet, indices: np.ndarray, max_neighbors: int | None =
             last = samples.neighbor_past[rows, -1]
             dist = np.where(samples.neighbor_past_mask[rows, -1], np.hypot(*last.T), np.inf)
             rows = rows[np.argsort(dist, kind="stable")[:count]]
-        past[row, :count] = samples.neighbor_past[rows]
-        past_mask[row, :count] = samples.neighbor_past_mask[rows]
-        future[row, :count] = samples.neighbor_future[rows]
-        future_mask[row, :count] = samples.neighbor_future_mask[rows]
+        slots[row, :count] = rows
+    return slots
+
+
+def collate(
+    samples: SampleSet,
+    indices: np.ndarray,
+    max_neighbors: int | None = None,
+    neighbor_forecast: np.ndarray | None = None,
+) -> Batch:
+    """A batch of `samples[indices]`; K = the largest neighbourhood among them (at least 1).
+
+    Neighbours as `neighbor_slots` picks them. `neighbor_forecast` (M, 12, 2), one row per
+    neighbour row of `samples`, is padded the same way into the batch's `neighbor_forecast`.
+    """
+    indices = np.asarray(indices, dtype=np.int64)
+    slots = neighbor_slots(samples, indices, max_neighbors)
+    real = slots >= 0
+    taken = np.where(real, slots, 0)
+
+    def padded(rows: np.ndarray, dtype: type) -> torch.Tensor:
+        """`rows[slots]` as `dtype`, zero (or False) where a slot is padding."""
+        if len(rows) == 0:  # no sample of the set has a neighbour: every slot is padding
+            return torch.from_numpy(np.zeros((*slots.shape, *rows.shape[1:]), dtype))
+        values: np.ndarray = rows[taken].astype(dtype, copy=False)
+        values[~real] = 0
+        return torch.from_numpy(values)
+
     return Batch(
         ego_past=torch.from_numpy(samples.ego_past[indices]),
         ego_past_mask=torch.from_numpy(samples.ego_past_mask[indices]),
         ego_future=torch.from_numpy(samples.ego_future[indices]),
-        neighbor_past=torch.from_numpy(past),
-        neighbor_past_mask=torch.from_numpy(past_mask),
-        neighbor_future=torch.from_numpy(future),
-        neighbor_future_mask=torch.from_numpy(future_mask),
+        neighbor_past=padded(samples.neighbor_past, np.float32),
+        neighbor_past_mask=padded(samples.neighbor_past_mask, np.bool_),
+        neighbor_future=padded(samples.neighbor_future, np.float32),
+        neighbor_future_mask=padded(samples.neighbor_future_mask, np.bool_),
+        neighbor_forecast=(
+            None if neighbor_forecast is None else padded(neighbor_forecast, np.float32)
+        ),
     )
 
 
@@ -82,10 +116,17 @@ def iterate_batches(
     shuffle: bool = False,
     generator: np.random.Generator | None = None,
     max_neighbors: int | None = None,
+    neighbor_forecast: np.ndarray | None = None,
 ) -> Iterator[Batch]:
-    """Batches over the whole set, optionally shuffled with a seeded generator."""
+    """Batches over the whole set, optionally shuffled with a seeded generator (and, if
+    given, carrying `neighbor_forecast`: see `collate`)."""
     order = np.arange(len(samples))
     if shuffle:
         (generator or np.random.default_rng(0)).shuffle(order)
     for lo in range(0, len(order), batch_size):
-        yield collate(samples, order[lo : lo + batch_size], max_neighbors=max_neighbors)
+        yield collate(
+            samples,
+            order[lo : lo + batch_size],
+            max_neighbors=max_neighbors,
+            neighbor_forecast=neighbor_forecast,
+        )

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -71,6 +72,26 @@ class _StageLoss(nn.Module):
 
     def forward(self, batch: Batch, stage: str) -> torch.Tensor:
         return self.planner.loss(batch, stage)
+
+
+class _FrozenForecasts(nn.Module):
+    """Lets `functional_call` run a planner's `frozen_forecasts` at given parameters."""
+
+    def __init__(self, planner: Planner) -> None:
+        super().__init__()
+        self.planner = planner
+
+    def forward(
+        self,
+        samples: SampleSet,
+        stage: str,
+        batch_size: int,
+        max_neighbors: int | None,
+        device: torch.device,
+    ) -> Any:
+        return self.planner.frozen_forecasts(
+            samples, stage, batch_size=batch_size, max_neighbors=max_neighbors, device=device
+        )
 
 
 @dataclass
@@ -145,6 +166,24 @@ class MergeContext:
             self.device,
         )
 
+    def _frozen_forecasts(self, samples: SampleSet) -> np.ndarray | None:
+        """The stage's frozen forecasts of `samples`, at the fixed (earlier merged) values."""
+        tensors = {f"planner.{name}": t for name, t in self.fixed.items()}
+        forecasts: np.ndarray | None = functional_call(
+            _FrozenForecasts(self.model),
+            tensors,
+            (samples, self.stage, self.batch_size, self.max_neighbors, self.device),
+        )
+        return forecasts
+
+    @cached_property
+    def train_forecasts(self) -> np.ndarray | None:
+        return self._frozen_forecasts(self.train)
+
+    @cached_property
+    def val_forecasts(self) -> np.ndarray | None:
+        return self._frozen_forecasts(self.val)
+
     def train_batches(self, epoch: int) -> Iterator[Batch]:
         generator = np.random.default_rng([self.seed, epoch])
         for batch in iterate_batches(
@@ -153,6 +192,7 @@ class MergeContext:
             shuffle=True,
             generator=generator,
             max_neighbors=self.max_neighbors,
+            neighbor_forecast=self.train_forecasts,
         ):
             yield batch.to(self.device)
 
@@ -184,6 +224,7 @@ class MergeContext:
                 batch_size=self.batch_size,
                 max_neighbors=self.max_neighbors,
                 device=self.device,
+                neighbor_forecast=self.val_forecasts,
             )
         if len(self.val) == 0:
             raise InvalidParameterError("the target validation split has no samples to select with")

@@ -57,6 +57,14 @@ def finetune(
         optimizer, factor=PLATEAU_FACTOR, patience=PLATEAU_PATIENCE
     )
 
+    # A frozen earlier stage's output, computed once (None for a one-stage backbone).
+    train_forecasts, val_forecasts = (
+        model.frozen_forecasts(
+            samples, stage, batch_size=batch_size, max_neighbors=max_neighbors, device=device
+        )
+        for samples in (train, val)
+    )
+
     def val_ade() -> float:
         model.eval()
         return mean_plan_ade(
@@ -65,6 +73,7 @@ def finetune(
             batch_size=batch_size,
             max_neighbors=max_neighbors,
             device=device,
+            neighbor_forecast=val_forecasts,
         )
 
     best_ade = val_ade()
@@ -80,7 +89,12 @@ def finetune(
         # Distinct from the merge phase's batch orders, still fixed by the seed.
         generator = np.random.default_rng([seed, epoch, 1])
         for batch in iterate_batches(
-            train, batch_size, shuffle=True, generator=generator, max_neighbors=max_neighbors
+            train,
+            batch_size,
+            shuffle=True,
+            generator=generator,
+            max_neighbors=max_neighbors,
+            neighbor_forecast=train_forecasts,
         ):
             if progress is not None:
                 progress.check()

@@ -8,6 +8,7 @@ predictions weigh as much as its plan), which would pick epochs for the wrong re
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -23,11 +24,18 @@ def mean_plan_ade(
     batch_size: int,
     max_neighbors: int | None,
     device: torch.device | str,
+    neighbor_forecast: np.ndarray | None = None,
 ) -> float:
-    """The plan's ADE over `samples` (`evaluate`'s), refusing an empty split."""
+    """The plan's ADE over `samples` (`evaluate`'s, with its `neighbor_forecast`), refusing
+    an empty split."""
     if len(samples) == 0:
         raise InvalidParameterError("the target validation split has no samples to select with")
     metrics = evaluate(
-        plan, samples, batch_size=batch_size, max_neighbors=max_neighbors, device=device
+        plan,
+        samples,
+        batch_size=batch_size,
+        max_neighbors=max_neighbors,
+        device=device,
+        neighbor_forecast=neighbor_forecast,
     )
     return metrics["ade"]

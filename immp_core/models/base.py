@@ -7,10 +7,12 @@ from dataclasses import asdict
 from enum import StrEnum
 from typing import Any, ClassVar, Self
 
+import numpy as np
 import torch
 from torch import nn
 
 from immp_core.data.batch import Batch
+from immp_core.data.samples import SampleSet
 from immp_core.errors import UnknownNameError
 from immp_core.memory import release_freed_memory, retain_freed_memory
 
@@ -86,6 +88,22 @@ class Planner(nn.Module, ABC):
             batch.ego_future,
             torch.ones(plan.shape[:-1], dtype=torch.bool, device=plan.device),
         )
+
+    def frozen_forecasts(
+        self,
+        samples: SampleSet,
+        stage: str,
+        *,
+        batch_size: int,
+        max_neighbors: int | None,
+        device: torch.device | str,
+    ) -> np.ndarray | None:
+        """What a part frozen while `stage` trains computes for every neighbour row of
+        `samples`, (M, 12, 2), computed once so that batches carry it (`iterate_batches`'s
+        `neighbor_forecast`, with the same `max_neighbors`) instead of every step
+        recomputing it; None (the default) where `stage` reads no frozen forecast."""
+        check_stage(self, stage)
+        return None
 
     def stage_parameters(self, stage: str) -> list[str]:
         """Names of the parameters trained in `stage` (default: all)."""

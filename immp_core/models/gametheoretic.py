@@ -24,14 +24,16 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import ClassVar
 
+import numpy as np
 import torch
 from torch import nn
 
 from immp_core import PRED_STEPS
-from immp_core.data.batch import Batch
+from immp_core.data.batch import Batch, collate, neighbor_slots
+from immp_core.data.samples import SampleSet
 from immp_core.errors import UnknownNameError
 from immp_core.losses import check_imitation_loss, chomp_collision_cost, imitation_loss
-from immp_core.models.base import ModuleGroup, Planner
+from immp_core.models.base import ModuleGroup, Planner, check_stage
 from immp_core.models.layers import (
     MaskedAttention,
     MaskedHistoryEncoder,
@@ -157,9 +159,41 @@ class GameTheoretic(Planner):
         # gradient, so its forward is not recorded: plan and gradients are what a
         # recorded-then-detached forecast gives, and its LSTMs run their inference
         # kernels, about half the time of a recorded forward (README, "Benchmarks").
-        with torch.no_grad():
-            forecast = self.forecast(batch)
+        # A batch that carries the frozen forecaster's output (`frozen_forecasts`) skips
+        # even that.
+        forecast = batch.neighbor_forecast
+        if forecast is None:
+            with torch.no_grad():
+                forecast = self.forecast(batch)
         return self.planner(batch, forecast)
+
+    def frozen_forecasts(
+        self,
+        samples: SampleSet,
+        stage: str,
+        *,
+        batch_size: int,
+        max_neighbors: int | None,
+        device: torch.device | str,
+    ) -> np.ndarray | None:
+        """While the planner trains, the forecaster's forecast of every neighbour row.
+
+        A neighbour's forecast reads only its own sample's agents, so it does not depend
+        on which batch carries it; the forecaster has no dropout or batch statistics, so
+        the model's mode does not change it either.
+        """
+        check_stage(self, stage)
+        if stage != "planner":
+            return None
+        forecasts = np.zeros((len(samples.neighbor_past), PRED_STEPS, 2), np.float32)
+        with torch.no_grad():
+            for start in range(0, len(samples), batch_size):
+                indices = np.arange(start, min(start + batch_size, len(samples)))
+                slots = neighbor_slots(samples, indices, max_neighbors)
+                batch = collate(samples, indices, max_neighbors).to(device)
+                real = slots >= 0
+                forecasts[slots[real]] = self.forecast(batch).cpu().numpy()[real]
+        return forecasts
 
     def loss(self, batch: Batch, stage: str) -> torch.Tensor:
         if stage == "forecaster":

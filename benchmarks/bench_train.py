@@ -12,7 +12,10 @@ sides differ in how the process's allocator keeps memory:
   a stage trained on a frozen one (GameTheoretic's planner) reads the frozen forecaster's
   output from its batches (`Planner.frozen_forecasts`, computed once per sample set
   before the clock, as training computes it once per stage, not per step);
-- today: the same step with glibc's malloc left as it was, as training ran before;
+- ours, no carried: ours with the frozen forecaster run in every step (what carrying
+  its forecasts saves);
+- today: the same step with glibc's malloc left as it was and the frozen forecaster run
+  in every step, as training ran before;
 - reference layout: every sample padded to 150 neighbours with every padded row run
   through the LSTMs, as the reference authors' models compute, glibc's malloc as theirs.
 
@@ -150,6 +153,7 @@ class SideSpec:
 
 SIDES = {
     "ours": SideSpec(dense=False, keeps_memory=True, frozen_forecasts=True),
+    "ours, no carried": SideSpec(dense=False, keeps_memory=True, frozen_forecasts=False),
     "today": SideSpec(dense=False, keeps_memory=False, frozen_forecasts=False),
     "reference layout": SideSpec(dense=True, keeps_memory=False, frozen_forecasts=False),
 }
@@ -300,7 +304,7 @@ def bench_stage(
     for name, (seconds, cpu_seconds, faults, _) in results.items():
         gflops = flops[name] * steps / seconds / 1e9
         print(
-            f"  {name:16s}: {trained / seconds:7.1f} samples/s (ours {seconds / base:5.2f}x), "
+            f"  {name:17s}: {trained / seconds:7.1f} samples/s (ours {seconds / base:5.2f}x), "
             f"{trained / cpu_seconds:7.1f} per CPU-s (ours {cpu_seconds / cpu_base:5.2f}x)  "
             f"{flops[name] / setup.batch_size / 1e6:5.1f} MFLOP/sample  {gflops:5.1f} GFLOP/s "
             f"= {gflops / peak:5.1%} of peak  {faults // steps:6d} page faults/step"
@@ -312,7 +316,7 @@ def bench_stage(
     )
     print(f"  largest loss difference between sides over all steps: {gap:.2e}")
     for name, pipe in pipes.items():
-        wanted = profiled and name != "reference layout"
+        wanted = profiled and name in ("ours", "today")
         pipe.send(wanted)
         if wanted:
             print(f"  profile of {name}, {steps} steps:\n{pipe.recv()}")

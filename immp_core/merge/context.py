@@ -63,35 +63,16 @@ class Progress:
             self.callback(1.0, None)
 
 
-class _StageLoss(nn.Module):
-    """Lets `functional_call` run a planner's `loss` (it only calls `forward`)."""
+class _PlannerMethod(nn.Module):
+    """Lets `functional_call` (which only calls `forward`) run one method of a planner."""
 
-    def __init__(self, planner: Planner) -> None:
+    def __init__(self, planner: Planner, method: str) -> None:
         super().__init__()
         self.planner = planner
+        self.method = method
 
-    def forward(self, batch: Batch, stage: str) -> torch.Tensor:
-        return self.planner.loss(batch, stage)
-
-
-class _FrozenForecasts(nn.Module):
-    """Lets `functional_call` run a planner's `frozen_forecasts` at given parameters."""
-
-    def __init__(self, planner: Planner) -> None:
-        super().__init__()
-        self.planner = planner
-
-    def forward(
-        self,
-        samples: SampleSet,
-        stage: str,
-        batch_size: int,
-        max_neighbors: int | None,
-        device: torch.device,
-    ) -> Any:
-        return self.planner.frozen_forecasts(
-            samples, stage, batch_size=batch_size, max_neighbors=max_neighbors, device=device
-        )
+    def forward(self, *args: Any, **kwargs: Any) -> Any:
+        return getattr(self.planner, self.method)(*args, **kwargs)
 
 
 @dataclass
@@ -132,7 +113,7 @@ class MergeContext:
 
     def __post_init__(self) -> None:
         self.stage = self.stage or self.model.stages[-1]
-        self._loss_module = _StageLoss(self.model)
+        self._loss_module = _PlannerMethod(self.model, "loss")
         self.parameter_names = self.model.stage_parameters(self.stage)
         merged_here = set(self.parameter_names)
         parameter_names = {name for name, _ in self.model.named_parameters()}
@@ -170,9 +151,14 @@ class MergeContext:
         """The stage's frozen forecasts of `samples`, at the fixed (earlier merged) values."""
         tensors = {f"planner.{name}": t for name, t in self.fixed.items()}
         forecasts: np.ndarray | None = functional_call(
-            _FrozenForecasts(self.model),
+            _PlannerMethod(self.model, "frozen_forecasts"),
             tensors,
-            (samples, self.stage, self.batch_size, self.max_neighbors, self.device),
+            (samples, self.stage),
+            {
+                "batch_size": self.batch_size,
+                "max_neighbors": self.max_neighbors,
+                "device": self.device,
+            },
         )
         return forecasts
 

@@ -40,12 +40,14 @@ def finetune(
     seed: int = 0,
     device: torch.device | str = "cpu",
     progress: Progress | None = None,
+    forecasts: tuple[np.ndarray | None, np.ndarray | None] | None = None,
 ) -> list[dict[str, Any]]:
     """Train `model`'s last stage in place with Adam on L_total; return per-epoch history.
 
     The state kept is the one with the best plan ADE on `val`. Epoch 0 is the model as
     given, so it is never worse on `val` than the start; training stops after
-    `patience` epochs without improvement.
+    `patience` epochs without improvement. `forecasts`: the model's frozen forecasts of
+    (train, val) if already computed (`frozen_split_forecasts`).
     """
     stage = model.stages[-1]
     model.to(device)
@@ -57,12 +59,8 @@ def finetune(
         optimizer, factor=PLATEAU_FACTOR, patience=PLATEAU_PATIENCE
     )
 
-    # A frozen earlier stage's output, computed once (None for a one-stage backbone).
-    train_forecasts, val_forecasts = (
-        model.frozen_forecasts(
-            samples, stage, batch_size=batch_size, max_neighbors=max_neighbors, device=device
-        )
-        for samples in (train, val)
+    train_forecasts, val_forecasts = forecasts or frozen_split_forecasts(
+        model, train, val, batch_size=batch_size, max_neighbors=max_neighbors, device=device
     )
 
     def val_ade() -> float:
@@ -131,6 +129,27 @@ def finetune(
     return history
 
 
+def frozen_split_forecasts(
+    model: Planner,
+    train: SampleSet,
+    val: SampleSet,
+    *,
+    batch_size: int,
+    max_neighbors: int | None,
+    device: torch.device | str,
+) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The last stage's frozen forecasts of train and val (None for a one-stage backbone)."""
+    stage = model.stages[-1]
+    model.to(device)
+    train_forecasts, val_forecasts = (
+        model.frozen_forecasts(
+            samples, stage, batch_size=batch_size, max_neighbors=max_neighbors, device=device
+        )
+        for samples in (train, val)
+    )
+    return train_forecasts, val_forecasts
+
+
 def finetune_choosing_rate(
     model: Planner,
     train: SampleSet,
@@ -153,6 +172,10 @@ def finetune_choosing_rate(
     """
     rates = FINETUNE_LRS if lr is None else (lr,)
     start = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    # The frozen part is the same in every run: its forecasts are computed once.
+    forecasts = frozen_split_forecasts(
+        model, train, val, batch_size=batch_size, max_neighbors=max_neighbors, device=device
+    )
     steps = -(-len(train) // batch_size)
     first_unit = 0 if progress is None else progress.done
     history: list[dict[str, Any]] = []
@@ -171,6 +194,7 @@ def finetune_choosing_rate(
             seed=seed,
             device=device,
             progress=progress,
+            forecasts=forecasts,
         )
         if progress is not None:
             progress.skip_to(first_unit + (index + 1) * epochs * steps)

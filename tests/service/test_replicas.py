@@ -62,8 +62,10 @@ def test_a_replica_killed_mid_job_loses_no_job_and_doubles_none(
             "architecture": "gametheoretic",
             "target_dataset_id": r.json()["id"],
             "checkpoint_ids": ids[1:],
-            "epochs": 2,
-            "finetune_epochs": 0,  # the default budget fine-tunes; two merge epochs suffice
+            # Long enough (~12 s here) that A alone cannot drain the queue while B starts,
+            # even where B's torch import is slow, and that A's job outlives the kill.
+            "epochs": 20,
+            "finetune_epochs": 0,  # the default budget fine-tunes; the merge alone suffices
         }
         job_ids = []
         for _ in range(JOBS):

@@ -11,7 +11,7 @@ Printed: the job's target-test figures (the later 20 % of the recording in time)
 merged planner, constant velocity and the pool's best member chosen on target val, and
 the merged ADE relative to each (the bar: at least 5 % below constant velocity).
 
-    .venv/bin/python benchmarks/bench_new_site.py --site zara2 --epochs 1 --max-train-samples 300 \
+    .venv/bin/python benchmarks/bench_new_site.py --site zara2 --epochs 1 --epoch-samples 300 \
         --fraction 0.35                                                # a smoke test
     .venv/bin/python benchmarks/bench_new_site.py --site zara2 --pool DIR   # a pool built before
 """
@@ -54,8 +54,8 @@ def build_pool(args: argparse.Namespace, out: Path) -> Path:
     command = [sys.executable, "-m", "immp_core.cli", "pretrain", "--arch", args.arch]
     command += ["--all-sources-for", args.site, "--out", str(out), "--epochs", str(args.epochs)]
     command += ["--interval", str(args.interval), "--seed", str(args.seed), "--no-progress"]
-    if args.max_train_samples is not None:
-        command += ["--max-train-samples", str(args.max_train_samples)]
+    if args.epoch_samples is not None:
+        command += ["--epoch-samples", str(args.epoch_samples)]
     print("$ immp " + " ".join(command[3:]), flush=True)
     start = time.perf_counter()
     subprocess.run(command, cwd=REPO, check=True)
@@ -73,7 +73,9 @@ def main() -> None:
     )
     parser.add_argument("--epochs", type=int, default=1, help="pool build: epochs per stage")
     parser.add_argument("--interval", type=int, default=1, help="pool build: keep every C-th")
-    parser.add_argument("--max-train-samples", type=int, default=300, help="pool build: cap")
+    parser.add_argument(
+        "--epoch-samples", type=int, default=300, help="pool build: samples per epoch"
+    )
     parser.add_argument("--drop", type=float, default=0.05, help="share of rows left out")
     parser.add_argument(
         "--fraction", type=float, default=1.0, help="upload the first part of the recording"

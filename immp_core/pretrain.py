@@ -13,6 +13,8 @@ An earlier stage (the GameTheoretic forecaster) keeps its own checkpoints, compo
 = that stage, as the paper's supplement does (forecaster: best ADE + every C-th epoch):
 the best ADE of its own prediction (`stage_prediction`, the neighbours' futures) and
 every `interval`-th epoch of that stage. They are merged stage by stage later.
+Every epoch trains on its own seeded draw of the train split (`EpochDraws`: the pool
+budget's samples per epoch, drawn afresh from the whole split).
 
 On the CPU a seed makes the whole run deterministic; CUDA kernels (cuDNN LSTMs) are not
 bitwise deterministic, so GPU runs give the same theta_0 but slightly different members.
@@ -33,6 +35,7 @@ from immp_core.data.batch import iterate_batches
 from immp_core.data.domains import domain_names, load_split, sources_for
 from immp_core.data.samples import SampleSet
 from immp_core.device import resolve_device
+from immp_core.epoch_draws import EpochDraws
 from immp_core.errors import InvalidParameterError, UnknownNameError
 from immp_core.evaluate import evaluate
 from immp_core.models.base import Planner
@@ -75,7 +78,7 @@ def pretrain_domain(
     seed: int,
     config: dict[str, Any] | None = None,
     batch_size: int = 128,
-    max_train_samples: int | None = None,
+    epoch_samples: int | None = None,
     device: str | torch.device | None = None,
     progress: bool = True,
     stage_epochs: Mapping[str, int] | None = None,
@@ -83,14 +86,16 @@ def pretrain_domain(
 ) -> list[Path]:
     """Train `architecture` on `domain`'s train split into the pool at `out_dir`.
 
-    `max_train_samples` trains on a seeded random subset (quick runs). Returns the files
-    written, theta_0 first.
+    Each epoch trains on `epoch_samples` samples drawn afresh from the whole split under
+    `seed` (`EpochDraws`; None or a number above the split's size: all of it). Returns
+    the files written, theta_0 first.
     """
     device = resolve_device(device)  # an unusable device is refused before the data is read
+    train = source_train_split(domain)
     return pretrain_on_samples(
         architecture,
         domain,
-        source_train_samples(domain, max_train_samples, seed),
+        train,
         load_split(domain, "val"),
         out_dir,
         epochs=epochs,
@@ -102,24 +107,15 @@ def pretrain_domain(
         progress=progress,
         stage_epochs=stage_epochs,
         lr=lr,
+        draws=EpochDraws.of([len(train)], epoch_samples, seed),
     )
 
 
-def source_train_samples(domain: str, max_train_samples: int | None, seed: int) -> SampleSet:
-    """What pre-merging trains `domain` on: its train split, or a seeded subset of it."""
+def source_train_split(domain: str) -> SampleSet:
+    """What pre-merging draws `domain`'s epochs from: its whole train split."""
     if domain not in domain_names():
         raise UnknownNameError(f"unknown domain '{domain}' (known: {', '.join(domain_names())})")
-    train = load_split(domain, "train")
-    if max_train_samples is None:
-        return train
-    if max_train_samples < 1:
-        raise InvalidParameterError(
-            f"max_train_samples must be at least 1, not {max_train_samples}"
-        )
-    if max_train_samples >= len(train):
-        return train
-    picker = np.random.default_rng([seed, 1])
-    return train.subset(np.sort(picker.choice(len(train), max_train_samples, replace=False)))
+    return load_split(domain, "train")
 
 
 def pretrain_sources(
@@ -148,8 +144,10 @@ def pretrain_on_samples(
     progress: bool = True,
     stage_epochs: Mapping[str, int] | None = None,
     lr: float = 1e-3,
+    draws: EpochDraws | None = None,
 ) -> list[Path]:
-    """Pre-merging on given train / val samples, labelled `domain` in the pool."""
+    """Pre-merging on given train / val samples, labelled `domain` in the pool; each
+    epoch on `draws`' samples of `train` (None: all of them)."""
     for name, value in (("epochs", epochs), ("interval", interval), ("batch_size", batch_size)):
         if value < 1:
             raise InvalidParameterError(f"{name} must be at least 1, not {value}")
@@ -171,22 +169,34 @@ def pretrain_on_samples(
     shuffler = np.random.default_rng([seed, 2])
     members: list[Checkpoint] = []
     best: dict[tuple[str, str], tuple[float, Checkpoint]] = {}
-    for stage in model.stages:
+    if draws is not None and sum(draws.part_sizes) != len(train):
+        raise ValueError(
+            f"draws over {sum(draws.part_sizes)} samples for a train set of {len(train)}"
+        )
+    for stage_index, stage in enumerate(model.stages):
         final = stage == model.stages[-1]
         optimizer, scheduler = _optimiser(model, stage, lr)
         bar = tqdm(
             range(1, counts[stage] + 1), desc=f"{domain} {stage}", disable=not progress, leave=True
         )
-        # An earlier, frozen stage's output, computed once per stage (or None).
-        train_forecasts, val_forecasts = (
-            model.frozen_forecasts(
-                samples, stage, batch_size=batch_size, max_neighbors=None, device=target
-            )
-            for samples in (train, val)
+        # An earlier, frozen stage's output (or None): once per stage for val, and once
+        # per train sample, the first time an epoch draws it.
+        val_forecasts = model.frozen_forecasts(
+            val, stage, batch_size=batch_size, max_neighbors=None, device=target
         )
+        train_forecasts = _DrawnForecasts(model, stage, train, batch_size, target)
         for epoch in bar:
+            drawn = np.arange(len(train)) if draws is None else draws.indices(stage_index, epoch)
+            epoch_train = train if len(drawn) == len(train) else train.subset(drawn)
             train_loss = _train_epoch(
-                model, stage, train, batch_size, shuffler, optimizer, target, train_forecasts
+                model,
+                stage,
+                epoch_train,
+                batch_size,
+                shuffler,
+                optimizer,
+                target,
+                train_forecasts.of(drawn),
             )
             val_loss = _mean_loss(model, stage, val, batch_size, target, val_forecasts)
             scheduler.step(val_loss)
@@ -271,6 +281,46 @@ def _train_epoch(
         # Accumulated on the device: one host sync per epoch, not per batch.
         total += loss.detach() * len(batch)
     return float(total) / len(train)
+
+
+class _DrawnForecasts:
+    """A frozen stage's forecasts of the train samples that epochs draw, each sample's
+    computed once (the frozen part does not change during its stage)."""
+
+    def __init__(
+        self, model: Planner, stage: str, train: SampleSet, batch_size: int, device: torch.device
+    ) -> None:
+        self.model, self.stage, self.train = model, stage, train
+        self.batch_size, self.device = batch_size, device
+        self.done = np.zeros(len(train), dtype=bool)
+        self.rows: np.ndarray | None = None  # (M, 12, 2) of the whole set once one is known
+
+    def of(self, drawn: np.ndarray) -> np.ndarray | None:
+        """The forecasts of the neighbour rows of the samples `drawn`, in their order."""
+        missing = drawn[~self.done[drawn]]
+        if len(missing):
+            computed = self.model.frozen_forecasts(
+                self.train.subset(missing),
+                self.stage,
+                batch_size=self.batch_size,
+                max_neighbors=None,
+                device=self.device,
+            )
+            if computed is None:
+                return None
+            if self.rows is None:
+                self.rows = np.zeros(
+                    (len(self.train.neighbor_past), *computed.shape[1:]), computed.dtype
+                )
+            self.rows[self.train.neighbor_rows(missing)] = computed
+            self.done[missing] = True
+        if self.rows is None:
+            return None
+        return (
+            self.rows
+            if len(drawn) == len(self.train)
+            else self.rows[self.train.neighbor_rows(drawn)]
+        )
 
 
 def _mean_loss(

@@ -33,7 +33,7 @@ QUICK_CONFIG = {"hidden": 32}
 # Small ETH-UCY scenes: they share no recording with the demo's THÖR target.
 QUICK_SOURCES = ("zara1", "hotel", "eth")
 QUICK_EPOCHS = 3
-QUICK_MAX_SAMPLES = 1500
+QUICK_EPOCH_SAMPLES = 1500
 POOL_FOLDER = "quick-pool"
 TOKEN_FILE = "admin-token"
 
@@ -48,7 +48,7 @@ def build_quick_pool(pool_dir: Path) -> None:
             interval=QUICK_EPOCHS,
             seed=0,
             config=QUICK_CONFIG,
-            max_train_samples=QUICK_MAX_SAMPLES,
+            epoch_samples=QUICK_EPOCH_SAMPLES,
             device="cpu",
             progress=True,
         )

@@ -31,7 +31,7 @@ def tiny_premerge() -> Callable[[str, Path, int], None]:
             seed=0,
             config={"hidden": 8},
             batch_size=32,
-            max_train_samples=32,
+            epoch_samples=32,
             device="cpu",
             progress=False,
         )

@@ -228,7 +228,7 @@ def test_pool_keeps_every_epoch_and_merges_from_the_cli(tmp_path: Path):
     pool_dir = tmp_path / "pool"
     # No --interval: DTPP's pool keeps every epoch (the paper's C = 1).
     pretrain = ["pretrain", "--arch", "dtpp", "--domain", "thor", "--out", str(pool_dir)]
-    pretrain += ["--epochs", "2", "--max-train-samples", "16", "--batch-size", "64"]
+    pretrain += ["--epochs", "2", "--epoch-samples", "16", "--batch-size", "64"]
     assert main([*pretrain, "--device", "cpu", "--no-progress"]) == 0
     entries = read_manifest(pool_dir)["entries"]
     roles = [role for e in entries for role in [e, *e["aliases"]]]  # twins are aliases

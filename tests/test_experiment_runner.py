@@ -11,9 +11,11 @@ import numpy as np
 import pytest
 import torch
 
+from immp_core import pretrain
 from immp_core.checkpoints import Checkpoint, CheckpointMeta
 from immp_core.commands import pretrain as pretrain_command
 from immp_core.data.domains import load_split
+from immp_core.epoch_draws import EpochDraws
 from immp_core.errors import IncompatibleCheckpointsError
 from immp_core.experiment import training_baselines
 from immp_core.experiment.budget import POOL_SEED, Budget
@@ -29,7 +31,7 @@ from immp_core.pool import (
     write_pool,
     write_theta0,
 )
-from immp_core.pretrain import initial_checkpoint, source_train_samples
+from immp_core.pretrain import initial_checkpoint
 
 
 def test_pool_built_under_another_config_is_refused(tmp_path: Path) -> None:
@@ -42,16 +44,47 @@ def test_pool_built_under_another_config_is_refused(tmp_path: Path) -> None:
 
 def test_domain_generalization_trains_on_the_samples_the_pool_trained_on() -> None:
     sources = ["thor", "ethucy-wo-eth"]
-    budget = Budget(max_source_samples=40)
-    train, val = generalization_samples(sources, budget)
-    # Each source's block is exactly the subset pre-merging trained that source on.
-    assert len(train) == 40 * len(sources)
-    for index, domain in enumerate(sources):
-        pooled = source_train_samples(domain, budget.max_source_samples, POOL_SEED)
-        block = train.subset(np.arange(40 * index, 40 * (index + 1)))
-        np.testing.assert_array_equal(block.ego_past, pooled.ego_past)
-        np.testing.assert_array_equal(block.ego_future, pooled.ego_future)
+    budget = Budget(epoch_samples=40)
+    train, val, draws = generalization_samples(sources, budget)
+    splits = [load_split(domain, "train") for domain in sources]
+    assert len(train) == sum(len(split) for split in splits)
+    for stage, epoch in ((0, 1), (0, 2), (1, 1)):
+        drawn = draws.indices(stage, epoch)
+        offset = 0
+        for domain, split in zip(sources, splits, strict=True):
+            # What pre-merging drew for this source in this epoch (pretrain_domain's draws).
+            pooled = EpochDraws.of([len(split)], budget.epoch_samples, POOL_SEED)
+            own = split.subset(pooled.indices(stage, epoch))
+            block = drawn[(drawn >= offset) & (drawn < offset + len(split))]
+            np.testing.assert_array_equal(train.subset(block).ego_past, own.ego_past, domain)
+            np.testing.assert_array_equal(train.subset(block).ego_future, own.ego_future)
+            offset += len(split)
+    # Every source trains on 40 a epoch (THÖR too, though its whole split is larger).
+    assert len(draws.indices(0, 1)) == 40 * len(sources)
     assert len(val) == sum(len(load_split(domain, "val")) for domain in sources)
+
+
+def test_domain_generalization_trains_each_epoch_on_that_epochs_draws(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    seen: list[np.ndarray] = []
+    original = pretrain._train_epoch
+
+    def recording(model, stage, train, *rest):
+        seen.append(train.ego_past)
+        return original(model, stage, train, *rest)
+
+    monkeypatch.setattr(pretrain, "_train_epoch", recording)
+    budget = Budget(pretrain_epochs=2, epoch_samples=30, batch_size=32)
+    theta0 = initial_checkpoint("dipp", {"hidden": 8}, seed=0)
+    sources = ["eth", "hotel"]
+    training_baselines.domain_generalization(
+        theta0, sources, seed=1, budget=budget, device=torch.device("cpu")
+    )
+    train, _, draws = generalization_samples(sources, budget)
+    assert len(seen) == 2
+    for epoch, trained in enumerate(seen, start=1):
+        np.testing.assert_array_equal(trained, train.subset(draws.indices(0, epoch)).ego_past)
 
 
 def test_pool_interval_is_the_budgets_unless_the_backbone_keeps_more_often() -> None:
@@ -73,13 +106,13 @@ def test_immp_merges_at_each_backbones_paper_rate(architecture: str) -> None:
 
 def test_pool_budget_is_four_times_the_first_tables_and_pretrain_defaults_follow_it() -> None:
     budget = Budget()
-    assert budget.pretrain_epochs * budget.max_source_samples >= 4 * 6 * 3000
+    assert budget.pretrain_epochs * budget.epoch_samples >= 4 * 6 * 3000
     parser = argparse.ArgumentParser()
     pretrain_command.register(parser.add_subparsers())
     args = parser.parse_args(["pretrain", "--arch", "dipp", "--domain", "thor", "--out", "p"])
-    assert (args.epochs, args.max_train_samples, args.batch_size, args.seed) == (
+    assert (args.epochs, args.epoch_samples, args.batch_size, args.seed) == (
         budget.pretrain_epochs,
-        budget.max_source_samples,
+        budget.epoch_samples,
         budget.batch_size,
         POOL_SEED,
     )
@@ -145,7 +178,7 @@ def test_domain_generalization_is_kept_beside_the_pool_under_its_key(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     theta0 = initial_checkpoint("dipp", {"hidden": 8}, seed=0)
-    budget = Budget(pretrain_epochs=1, max_source_samples=32, batch_size=32)
+    budget = Budget(pretrain_epochs=1, epoch_samples=32, batch_size=32)
 
     def generalized(seed: int) -> dict[str, torch.Tensor]:
         model = training_baselines.domain_generalization(

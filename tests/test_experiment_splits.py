@@ -25,7 +25,7 @@ from immp_core.pretrain import initial_checkpoint
 SOURCE = "eth"  # the smallest val split: DG selects on it
 TINY = Budget(
     pretrain_epochs=1,
-    max_source_samples=32,
+    epoch_samples=32,
     target_epochs=1,
     merge_epochs=1,
     merge_lr=1e-3,

@@ -52,7 +52,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     for name in (
         "pretrain_epochs",
         "interval",
-        "max_source_samples",
+        "epoch_samples",
         "target_epochs",
         "merge_epochs",
         "finetune_epochs",
@@ -93,7 +93,7 @@ def experiment(args: argparse.Namespace) -> int:
     budget = Budget(
         pretrain_epochs=args.pretrain_epochs,
         interval=args.interval,
-        max_source_samples=args.max_source_samples,
+        epoch_samples=args.epoch_samples,
         target_epochs=args.target_epochs,
         merge_epochs=args.merge_epochs,
         finetune_epochs=args.finetune_epochs,

@@ -56,11 +56,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--batch-size", type=int, default=budget.batch_size)
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument(
-        "--max-train-samples",
+        "--epoch-samples",
         type=int,
-        default=budget.max_source_samples,
-        help="train on a seeded random subset of this size (default: the budget's "
-        f"{budget.max_source_samples}; a number above a split's size takes all of it)",
+        default=budget.epoch_samples,
+        help="samples each epoch draws afresh from the whole train split (default: the "
+        f"budget's {budget.epoch_samples}; a number above a split's size takes all of it)",
     )
     parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if any)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -76,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
         "seed": args.seed,
         "batch_size": args.batch_size,
         "lr": args.lr,
-        "max_train_samples": args.max_train_samples,
+        "epoch_samples": args.epoch_samples,
         "device": args.device,
         "progress": not args.no_progress,
         "stage_epochs": _stage_epochs(args.stage_epochs),

@@ -59,16 +59,22 @@ class SampleSet:
     def neighbor_counts(self) -> np.ndarray:
         return np.diff(self.neighbor_offsets)
 
-    def subset(self, indices: np.ndarray) -> SampleSet:
-        """The samples at `indices`, neighbour rows carried along."""
+    def neighbor_rows(self, indices: np.ndarray) -> np.ndarray:
+        """The neighbour rows of the samples at `indices`, in their order (int64)."""
         indices = np.asarray(indices, dtype=np.int64)
         starts, stops = self.neighbor_offsets[indices], self.neighbor_offsets[indices + 1]
-        rows = (
+        return (
             np.concatenate([np.arange(a, b) for a, b in zip(starts, stops, strict=True)])
             if len(indices)
             else np.zeros(0, dtype=np.int64)
         ).astype(np.int64)
-        offsets = np.concatenate([[0], np.cumsum(stops - starts)]).astype(np.int64)
+
+    def subset(self, indices: np.ndarray) -> SampleSet:
+        """The samples at `indices`, neighbour rows carried along."""
+        indices = np.asarray(indices, dtype=np.int64)
+        rows = self.neighbor_rows(indices)
+        counts = self.neighbor_offsets[indices + 1] - self.neighbor_offsets[indices]
+        offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
         return SampleSet(
             ego_past=self.ego_past[indices],
             ego_past_mask=self.ego_past_mask[indices],

@@ -26,7 +26,10 @@ class Budget:
     # source planners gained only 1-6 % over constant velocity on their own val data.
     pretrain_epochs: int = 12  # per stage, per source (the pool is built once per target)
     interval: int = 3  # every interval-th epoch joins the pool (see `pool_interval`)
-    max_source_samples: int = 6000  # seeded subset of each source's train split
+    # Drawn afresh each epoch from the source's whole train split (`EpochDraws`), not one
+    # fixed subset of 6000: at the same cost the sources' own val ADE kept improving to
+    # the last epoch instead of turning up after a few (README, "Pre-merging").
+    epoch_samples: int = 6000
     target_epochs: int = 30  # target-only training (best epoch on target val kept)
     merge_epochs: int = 40  # learned-merge weight epochs (early stopping on target val)
     # None: each backbone's paper rate (`Planner.merge_lr`: 1e-3 GameTheoretic and DIPP,

@@ -126,7 +126,7 @@ def build_pool(
             seed=pool_seed,
             config=config,
             batch_size=budget.batch_size,
-            max_train_samples=budget.max_source_samples,
+            epoch_samples=budget.epoch_samples,
             device=device,
         )
     return time.perf_counter() - start

@@ -4,9 +4,10 @@ All three start from the pool's theta_0 (the same initial weights the sources us
 keep their best epoch on a validation split:
 - Target only trains on the target train split, selected on target val.
 - Domain Generalization trains on the union of the very samples the pool's sources
-  trained on (each source's seeded subset of `max_source_samples`, drawn under the
-  pool's seed) for as many epochs, and is selected on the union of their val splits (the
-  pool's members are selected on those); it never sees the target.
+  trained on, epoch by epoch (each source's `epoch_samples` drawn from its train split
+  under the pool's seed, `EpochDraws`), for as many epochs, and is selected on the union
+  of their val splits (the pool's members are selected on those); it never sees the
+  target.
 - Domain Adaptation fine-tunes the DG model on the target train split, selected on
   target val.
 
@@ -30,11 +31,12 @@ import torch
 from immp_core.checkpoints import Checkpoint, load_checkpoint, save_checkpoint, state_sha256
 from immp_core.data.domains import load_split
 from immp_core.data.samples import SampleSet, concat
+from immp_core.epoch_draws import EpochDraws
 from immp_core.experiment.budget import POOL_SEED, Budget
 from immp_core.merge.finetune import finetune_choosing_rate
 from immp_core.models.base import Planner
 from immp_core.pool import load_pool
-from immp_core.pretrain import pretrain_on_samples, source_train_samples
+from immp_core.pretrain import pretrain_on_samples, source_train_split
 
 
 def _trained_from_theta0(
@@ -47,6 +49,7 @@ def _trained_from_theta0(
     seed: int,
     budget: Budget,
     device: torch.device,
+    draws: EpochDraws | None = None,
 ) -> Checkpoint:
     """The best-on-val ADE checkpoint of a pre-merging-style run from theta_0."""
     with tempfile.TemporaryDirectory() as pool_dir:
@@ -63,6 +66,7 @@ def _trained_from_theta0(
             batch_size=budget.batch_size,
             device=device,
             progress=True,
+            draws=draws,
         )
         return load_pool(pool_dir, selections=["best_ade"]).last_stage_members()[0]
 
@@ -90,11 +94,12 @@ def target_only(
 
 def generalization_samples(
     sources: Sequence[str], budget: Budget, pool_seed: int = POOL_SEED
-) -> tuple[SampleSet, SampleSet]:
-    """Domain Generalization's train and val sets: the source samples the pool built under
-    `pool_seed` trained on, pooled."""
-    train = concat([source_train_samples(d, budget.max_source_samples, pool_seed) for d in sources])
-    return train, concat([load_split(domain, "val") for domain in sources])
+) -> tuple[SampleSet, SampleSet, EpochDraws]:
+    """Domain Generalization's train and val sets, and its epochs' draws of train: each
+    epoch the samples every source of the pool built under `pool_seed` trained on."""
+    splits = [source_train_split(domain) for domain in sources]
+    draws = EpochDraws.of([len(split) for split in splits], budget.epoch_samples, pool_seed)
+    return concat(splits), concat([load_split(domain, "val") for domain in sources]), draws
 
 
 # Where beside a pool the Domain Generalization models are kept, one file per key.
@@ -112,7 +117,7 @@ def generalization_key(
         "sources": sorted(sources),
         "pool_seed": pool_seed,
         "seed": seed,
-        "max_source_samples": budget.max_source_samples,
+        "epoch_samples": budget.epoch_samples,
         "epochs": budget.pretrain_epochs,
         "batch_size": budget.batch_size,
     }
@@ -134,7 +139,7 @@ def domain_generalization(
     kept = None if pool_dir is None else pool_dir / GENERALIZATION_DIR / f"{key}.safetensors"
     if kept is not None and kept.is_file():
         return load_checkpoint(kept).build_model()
-    train, val = generalization_samples(sources, budget, pool_seed)
+    train, val, draws = generalization_samples(sources, budget, pool_seed)
     best = _trained_from_theta0(
         theta0,
         "sources",
@@ -144,6 +149,7 @@ def domain_generalization(
         seed=seed,
         budget=budget,
         device=device,
+        draws=draws,
     )
     if kept is not None:
         kept.parent.mkdir(parents=True, exist_ok=True)

@@ -46,6 +46,9 @@ def test_every_rate_runs_from_the_same_start_and_the_best_on_val_is_kept(splits,
     assert {entry["start_lr"] for entry in history} == set(RATES)
     starts = [e["val_ade"] for e in history if e["epoch"] == 0]
     assert len(starts) == len(RATES) and max(starts) - min(starts) < 1e-9
+    # Measured once for all runs, and it is the start's own val ADE.
+    start = initial_checkpoint("dipp", CONFIG, seed=0).build_model()
+    assert starts[0] == pytest.approx(evaluate(start, splits[1])["ade"], rel=1e-6)
     best = {r: min(e["val_ade"] for e in history if e["start_lr"] == r) for r in RATES}
     assert abs(best[RATES[0]] - best[RATES[1]]) > 1e-3  # the choice matters here
     assert rate == min(best, key=best.__getitem__)

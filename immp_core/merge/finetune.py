@@ -41,13 +41,15 @@ def finetune(
     device: torch.device | str = "cpu",
     progress: Progress | None = None,
     forecasts: tuple[np.ndarray | None, np.ndarray | None] | None = None,
+    start_val_ade: float | None = None,
 ) -> list[dict[str, Any]]:
     """Train `model`'s last stage in place with Adam on L_total; return per-epoch history.
 
     The state kept is the one with the best plan ADE on `val`. Epoch 0 is the model as
     given, so it is never worse on `val` than the start; training stops after
     `patience` epochs without improvement. `forecasts`: the model's frozen forecasts of
-    (train, val) if already computed (`frozen_split_forecasts`).
+    (train, val) if already computed (`frozen_split_forecasts`); `start_val_ade`: the
+    given model's val plan ADE if already measured.
     """
     stage = model.stages[-1]
     model.to(device)
@@ -74,7 +76,7 @@ def finetune(
             neighbor_forecast=val_forecasts,
         )
 
-    best_ade = val_ade()
+    best_ade = val_ade() if start_val_ade is None else start_val_ade
     best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
     history: list[dict[str, Any]] = [
         {"phase": "finetune", "epoch": 0, "train_loss": None, "val_ade": best_ade, "lr": lr}
@@ -176,6 +178,15 @@ def finetune_choosing_rate(
     forecasts = frozen_split_forecasts(
         model, train, val, batch_size=batch_size, max_neighbors=max_neighbors, device=device
     )
+    # Every run starts from the same state: its val ADE is measured once.
+    start_val_ade = mean_plan_ade(
+        model,
+        val,
+        batch_size=batch_size,
+        max_neighbors=max_neighbors,
+        device=device,
+        neighbor_forecast=forecasts[1],
+    )
     steps = -(-len(train) // batch_size)
     first_unit = 0 if progress is None else progress.done
     history: list[dict[str, Any]] = []
@@ -195,6 +206,7 @@ def finetune_choosing_rate(
             device=device,
             progress=progress,
             forecasts=forecasts,
+            start_val_ade=start_val_ade,
         )
         if progress is not None:
             progress.skip_to(first_unit + (index + 1) * epochs * steps)

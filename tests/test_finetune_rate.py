@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from immp_core.checkpoints import Checkpoint, CheckpointMeta
 from immp_core.data.domains import load_split
 from immp_core.data.samples import SampleSet
 from immp_core.evaluate import evaluate
 from immp_core.merge import finetune as finetune_module
-from immp_core.merge import run_merge
+from immp_core.merge import run_merge, significance
 from immp_core.merge.context import Progress
 from immp_core.merge.finetune import FINETUNE_LRS, finetune_choosing_rate
 from immp_core.pretrain import initial_checkpoint
@@ -32,13 +33,14 @@ def splits() -> tuple[SampleSet, SampleSet]:
 
 
 def tuned(splits, rates, monkeypatch) -> tuple[float, float, list[dict]]:
-    """(kept val ADE, kept rate, history) of a rate-choosing fine-tune from theta_0."""
+    """(kept val ADE, kept rate, history) of a rate-choosing fine-tune from theta_0, its
+    best state kept whatever its gain (the acceptance has its own tests)."""
     monkeypatch.setattr(finetune_module, "FINETUNE_LRS", rates)
+    monkeypatch.setattr(significance, "SIGNIFICANT_STANDARD_ERRORS", 0.0)
     model = initial_checkpoint("dipp", CONFIG, seed=0).build_model()
-    history, rate = finetune_choosing_rate(
-        model, *splits, epochs=3, lr=None, patience=3, batch_size=32
-    )
-    return evaluate(model, splits[1])["ade"], rate, history
+    choice = finetune_choosing_rate(model, *splits, epochs=3, lr=None, patience=3, batch_size=32)
+    assert choice.kept
+    return evaluate(model, splits[1])["ade"], choice.rate, choice.history
 
 
 def test_every_rate_runs_from_the_same_start_and_the_best_on_val_is_kept(splits, monkeypatch):
@@ -60,10 +62,8 @@ def test_every_rate_runs_from_the_same_start_and_the_best_on_val_is_kept(splits,
 
 def test_a_given_rate_is_the_only_one_tried(splits):
     model = initial_checkpoint("dipp", CONFIG, seed=0).build_model()
-    history, rate = finetune_choosing_rate(
-        model, *splits, epochs=2, lr=5e-4, patience=2, batch_size=32
-    )
-    assert rate == 5e-4 and {entry["start_lr"] for entry in history} == {5e-4}
+    choice = finetune_choosing_rate(model, *splits, epochs=2, lr=5e-4, patience=2, batch_size=32)
+    assert choice.rate == 5e-4 and {entry["start_lr"] for entry in choice.history} == {5e-4}
 
 
 def test_immp_jobs_choose_the_finetune_rate_unless_told(splits):
@@ -109,3 +109,19 @@ def test_progress_counts_every_rate(splits):
         model, *splits, epochs=2, lr=None, patience=1, batch_size=32, progress=progress
     )
     assert progress.done == progress.total
+
+
+@pytest.mark.parametrize(("threshold", "kept"), [(0.0, True), (1e9, False)])
+def test_the_best_fine_tune_is_kept_only_when_its_val_gain_is_significant(
+    splits, monkeypatch, threshold, kept
+):
+    monkeypatch.setattr(significance, "SIGNIFICANT_STANDARD_ERRORS", threshold)
+    model = initial_checkpoint("dipp", CONFIG, seed=0).build_model()
+    start = {k: v.clone() for k, v in model.state_dict().items()}
+    choice = finetune_choosing_rate(model, *splits, epochs=3, lr=1e-3, patience=3, batch_size=32)
+    assert choice.kept is kept and choice.val_gain > 0  # it did gain on val
+    best = min(entry["val_ade"] for entry in choice.history)
+    now = evaluate(model, splits[1])["ade"]
+    unchanged = all(torch.equal(start[k], v) for k, v in model.state_dict().items())
+    assert unchanged is not kept
+    assert now == pytest.approx(best if kept else choice.history[0]["val_ade"], rel=1e-6)

@@ -174,7 +174,8 @@ def test_padded_neighbours_change_nothing(name: str, batch: Batch):
     with torch.no_grad():
         plan = model(batch)
         padded = model(with_padding(batch, 3))
-    torch.testing.assert_close(padded, plan, atol=1e-5, rtol=0)
+    # float32 rounding only: plans reach ~12 m, where 1e-5 is a few ulps.
+    torch.testing.assert_close(padded, plan, atol=1e-5, rtol=2e-6)
 
 
 @pytest.mark.parametrize("name", BACKBONES)

@@ -4,11 +4,14 @@ The paper gives no fine-tuning rate. One fixed rate does not suit every start: o
 a merged GameTheoretic planner fine-tuned at 1e-3 was worse on target val after its
 first epoch and never recovered (so IMMP + Finetune kept the merge), while 1e-4 gained
 3 % on val and test. `finetune_choosing_rate` therefore tries each rate of
-`FINETUNE_LRS` from the same start and keeps the best state on target val.
+`FINETUNE_LRS` from the same start and takes the best state on target val, and keeps it
+only where its val gain is larger than val's noise (`significance`): val-chosen
+fine-tunes that won on val by a little lost on the later test windows in several runs.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -17,7 +20,8 @@ import torch
 from immp_core.data.batch import iterate_batches
 from immp_core.data.samples import SampleSet
 from immp_core.merge.context import Progress
-from immp_core.merge.validation import mean_plan_ade
+from immp_core.merge.significance import significant_gain
+from immp_core.merge.validation import mean_plan_ade, plan_errors
 from immp_core.models.base import Planner
 
 # Halve the learning rate after this many epochs without a better validation plan ADE.
@@ -152,6 +156,18 @@ def frozen_split_forecasts(
     return train_forecasts, val_forecasts
 
 
+@dataclass(frozen=True)
+class FinetuneChoice:
+    """What `finetune_choosing_rate` did: every run's history (each entry names its
+    `start_lr`), the rate of the best run, and whether its state was kept."""
+
+    history: list[dict[str, Any]]
+    rate: float
+    kept: bool
+    val_gain: float  # the best run's val plan ADE gain over the start, metres
+    val_gain_standard_error: float  # agent-clustered
+
+
 def finetune_choosing_rate(
     model: Planner,
     train: SampleSet,
@@ -165,10 +181,11 @@ def finetune_choosing_rate(
     seed: int = 0,
     device: torch.device | str = "cpu",
     progress: Progress | None = None,
-) -> tuple[list[dict[str, Any]], float]:
-    """`finetune` at `lr`, or (None) at each of `FINETUNE_LRS` from the same start, keeping
-    the state with the best val plan ADE; returns the history of every run (each entry
-    names its `start_lr`) and the rate whose state was kept.
+) -> FinetuneChoice:
+    """`finetune` at `lr`, or (None) at each of `FINETUNE_LRS` from the same start; the
+    state with the best val plan ADE is kept only where its gain over the start is
+    significant (`significant_gain`: at least twice its agent-clustered standard error),
+    else `model` is left at its start.
 
     Every run has `epochs` of progress units; a run stopped early counts its rest as done.
     """
@@ -215,5 +232,18 @@ def finetune_choosing_rate(
         if best is None or score < best[0]:
             best = (score, rate, {k: v.detach().clone() for k, v in model.state_dict().items()})
     assert best is not None  # `rates` is never empty
-    model.load_state_dict(best[2])
-    return history, best[1]
+    errors = {}
+    for name, state in (("start", start), ("tuned", best[2])):
+        model.load_state_dict(state)
+        errors[name] = plan_errors(
+            model,
+            val,
+            batch_size=batch_size,
+            max_neighbors=max_neighbors,
+            device=device,
+            neighbor_forecast=forecasts[1],
+        )
+    gain, standard_error, kept = significant_gain(errors["start"], errors["tuned"], val)
+    if not kept:
+        model.load_state_dict(start)
+    return FinetuneChoice(history, best[1], kept, gain, standard_error)

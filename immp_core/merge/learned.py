@@ -15,6 +15,7 @@ Optionally the merged planner is then fine-tuned as an ordinary model (last stag
 from __future__ import annotations
 
 import copy
+import math
 from typing import Any
 
 import torch
@@ -162,7 +163,7 @@ class LearnedMerge(MergeMethod):
             before_finetune = parameters
             model = copy.deepcopy(context.model)
             model.load_state_dict(context.full_state(parameters))
-            tuned, rate = finetune_choosing_rate(
+            choice = finetune_choosing_rate(
                 model,
                 context.train,
                 context.val,
@@ -175,10 +176,15 @@ class LearnedMerge(MergeMethod):
                 device=context.device,
                 progress=context.progress,
             )
-            history.extend(tuned)
+            history.extend(choice.history)
             parameters = {name: p.detach() for name, p in model.named_parameters()}
-            selected["finetune_val_ade"] = min(entry["val_ade"] for entry in tuned)
-            selected["finetune_lr"] = rate
+            selected["finetune_val_ade"] = min(entry["val_ade"] for entry in choice.history)
+            selected["finetune_lr"] = choice.rate
+            selected["finetune_kept"] = choice.kept
+            selected["finetune_val_gain"] = choice.val_gain
+            # None where val holds too few agents to measure its noise (JSON has no inf).
+            error = choice.val_gain_standard_error
+            selected["finetune_val_gain_standard_error"] = None if math.isinf(error) else error
         report = {
             label: {group: float(best_weights[i, j]) for j, group in enumerate(vectors.groups)}
             for i, label in enumerate(context.labels)

@@ -195,15 +195,20 @@ def finetune_choosing_rate(
     forecasts = frozen_split_forecasts(
         model, train, val, batch_size=batch_size, max_neighbors=max_neighbors, device=device
     )
-    # Every run starts from the same state: its val ADE is measured once.
-    start_val_ade = mean_plan_ade(
-        model,
-        val,
-        batch_size=batch_size,
-        max_neighbors=max_neighbors,
-        device=device,
-        neighbor_forecast=forecasts[1],
-    )
+
+    def val_errors() -> np.ndarray:
+        return plan_errors(
+            model,
+            val,
+            batch_size=batch_size,
+            max_neighbors=max_neighbors,
+            device=device,
+            neighbor_forecast=forecasts[1],
+        )
+
+    # Every run starts from the same state: its val errors are measured once.
+    start_errors = val_errors()
+    start_val_ade = float(start_errors.mean())
     steps = -(-len(train) // batch_size)
     first_unit = 0 if progress is None else progress.done
     history: list[dict[str, Any]] = []
@@ -232,18 +237,8 @@ def finetune_choosing_rate(
         if best is None or score < best[0]:
             best = (score, rate, {k: v.detach().clone() for k, v in model.state_dict().items()})
     assert best is not None  # `rates` is never empty
-    errors = {}
-    for name, state in (("start", start), ("tuned", best[2])):
-        model.load_state_dict(state)
-        errors[name] = plan_errors(
-            model,
-            val,
-            batch_size=batch_size,
-            max_neighbors=max_neighbors,
-            device=device,
-            neighbor_forecast=forecasts[1],
-        )
-    gain, standard_error, kept = significant_gain(errors["start"], errors["tuned"], val)
+    model.load_state_dict(best[2])
+    gain, standard_error, kept = significant_gain(start_errors, val_errors(), val)
     if not kept:
         model.load_state_dict(start)
     return FinetuneChoice(history, best[1], kept, gain, standard_error)

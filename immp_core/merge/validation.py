@@ -12,10 +12,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from immp_core.data.batch import iterate_batches
 from immp_core.data.samples import SampleSet
 from immp_core.errors import InvalidParameterError
-from immp_core.evaluate import PlanFunction, evaluate
+from immp_core.evaluate import PlanFunction, evaluate, planned_batches
 
 
 def mean_plan_ade(
@@ -51,20 +50,11 @@ def plan_errors(
     device: torch.device | str,
     neighbor_forecast: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(N,) each window's plan ADE, in sample order, in eval mode without gradients."""
-    was_training = model.training
-    model.to(device).eval()
-    errors = []
-    try:
-        with torch.no_grad():
-            for batch in iterate_batches(
-                samples,
-                batch_size,
-                max_neighbors=max_neighbors,
-                neighbor_forecast=neighbor_forecast,
-            ):
-                batch = batch.to(device)
-                errors.append((model(batch) - batch.ego_future).norm(dim=-1).mean(-1).cpu())
-    finally:
-        model.train(was_training)
+    """(N,) each window's plan ADE, in sample order (`planned_batches`)."""
+    errors = [
+        (plan - batch.ego_future).norm(dim=-1).mean(-1).cpu()
+        for plan, batch in planned_batches(
+            model, samples, batch_size, max_neighbors, device, neighbor_forecast
+        )
+    ]
     return torch.cat(errors).numpy() if errors else np.zeros(0)

@@ -36,7 +36,7 @@ def test_copies_of_an_agents_windows_are_no_new_evidence() -> None:
     assert window_level < 0.5 * repeated
 
 
-def test_clusters_are_agents_of_a_recording_and_the_gain_needs_two_errors() -> None:
+def test_clusters_are_agents_of_a_recording() -> None:
     val = load_split("zara2", "val")
     clusters = agent_clusters(val)
     assert clusters.max() + 1 == len(
@@ -50,4 +50,19 @@ def test_clusters_are_agents_of_a_recording_and_the_gain_needs_two_errors() -> N
     after = before + 0.01
     after[clusters == 0] -= 1.0
     gain, error, kept = significant_gain(before, after, val)
-    assert gain > 0 and not kept and gain < 2 * error
+    assert gain > 0 and not kept and gain < error
+
+
+@pytest.mark.parametrize(("errors_of_gain", "kept"), [(0.5, False), (1.5, True)])
+def test_a_gain_is_kept_from_one_standard_error_on(errors_of_gain: float, kept: bool) -> None:
+    val = load_split("zara2", "val")
+    noise = np.random.default_rng(1).normal(scale=0.05, size=len(val))
+    noise -= noise.mean()
+    # A constant shift of every gain leaves their clustered error as it is.
+    error = clustered_standard_error(noise, agent_clusters(val))
+    before = np.full(len(val), 0.5)
+    gain, measured, significant = significant_gain(
+        before, before - noise - errors_of_gain * error, val
+    )
+    assert measured == pytest.approx(error) and gain == pytest.approx(errors_of_gain * error)
+    assert significant is kept

@@ -184,7 +184,7 @@ def finetune_choosing_rate(
 ) -> FinetuneChoice:
     """`finetune` at `lr`, or (None) at each of `FINETUNE_LRS` from the same start; the
     state with the best val plan ADE is kept only where its gain over the start is
-    significant (`significant_gain`: at least twice its agent-clustered standard error),
+    significant (`significant_gain`: at least its agent-clustered standard error),
     else `model` is left at its start.
 
     Every run has `epochs` of progress units; a run stopped early counts its rest as done.

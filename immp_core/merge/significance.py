@@ -16,8 +16,10 @@ import numpy as np
 
 from immp_core.data.samples import SampleSet
 
-# A fine-tune is kept only when its val gain is at least this many clustered standard errors.
-SIGNIFICANT_STANDARD_ERRORS = 2.0
+# A fine-tune is kept only when its val gain is at least this many clustered standard
+# errors: the one-standard-error rule of model selection (prefer the simpler model, here
+# the start, unless the other wins by more than the noise of the comparison).
+SIGNIFICANT_STANDARD_ERRORS = 1.0
 
 
 def agent_clusters(samples: SampleSet) -> np.ndarray:

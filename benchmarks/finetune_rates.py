@@ -4,8 +4,10 @@ Merges the pool for the target (IMMP, module level, the experiment budget withou
 fine-tune), then fine-tunes the merge at each rate of `FINETUNE_LRS` from the same
 start, as IMMP + Finetune does. Prints, per rate, the val ADE after every epoch until
 it stops early as the experiment's would, the best one and the test ADE of the state
-kept, beside the merge and constant velocity, and which rate target val chooses. Test
-ADE is printed to read, never used to choose.
+kept, beside the merge and constant velocity, which rate target val chooses, and its
+val gain over the merge with the agent-clustered standard error (and the window-level
+one, for comparison) that decides whether IMMP + Finetune keeps it (`significance`).
+Test ADE is printed to read, never used to choose.
 Usage: python benchmarks/finetune_rates.py --target thor --arch gametheoretic --pool-dir DIR
 """
 
@@ -14,6 +16,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from immp_core.baselines.constant_velocity import constant_velocity_plan
@@ -23,6 +26,8 @@ from immp_core.experiment.budget import Budget
 from immp_core.experiment.runner import merge_pool
 from immp_core.merge import run_merge
 from immp_core.merge.finetune import FINETUNE_LRS, finetune
+from immp_core.merge.significance import agent_clusters, significant_gain
+from immp_core.merge.validation import plan_errors
 
 
 def main() -> None:
@@ -50,10 +55,12 @@ def main() -> None:
     shown = ("val", "test")
     cv = {split: evaluate(constant_velocity_plan, splits[split])["ade"] for split in shown}
     start = {split: evaluate(merged_model(), splits[split])["ade"] for split in shown}
+    errors = {"samples": splits["val"], "batch_size": 256, "max_neighbors": None, "device": "cpu"}
+    start_errors = plan_errors(merged_model(), **errors)
     print(f"{args.target}/{args.arch}, seed {args.seed}: ADE val / test")
     print(f"  constant velocity  {cv['val']:.4f} / {cv['test']:.4f}")
     print(f"  IMMP (the start)   {start['val']:.4f} / {start['test']:.4f}")
-    best: tuple[float, float] | None = None
+    best: tuple[float, float, np.ndarray] | None = None
     for lr in FINETUNE_LRS:
         model = merged_model()
         history = finetune(
@@ -71,9 +78,16 @@ def main() -> None:
         curve = " ".join(f"{entry['val_ade']:.3f}" for entry in history)
         print(f"  fine-tune at {lr:g}: kept val {kept:.4f} / test {test:.4f}; val by epoch {curve}")
         if best is None or kept < best[0]:
-            best = (kept, lr)
+            best = (kept, lr, plan_errors(model, **errors))
     assert best is not None
-    print(f"target val chooses {best[1]:g}")
+    gain, error, significant = significant_gain(start_errors, best[2], splits["val"])
+    window_level = (start_errors - best[2]).std(ddof=1) / np.sqrt(len(start_errors))
+    agents = agent_clusters(splits["val"]).max() + 1
+    print(
+        f"target val chooses {best[1]:g}: val gain {gain:+.4f} m, agent-clustered standard "
+        f"error {error:.4f} over {agents} agents (window-level {window_level:.4f} over "
+        f"{len(start_errors)} windows); {'kept' if significant else 'not kept: the merge stays'}"
+    )
 
 
 if __name__ == "__main__":

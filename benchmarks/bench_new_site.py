@@ -127,6 +127,14 @@ def report(metrics: dict) -> None:
             print(
                 f"  {label:42s} {figures[name]['ade']:.3f}  {figures[name]['fde']:.3f}  {relative}"
             )
+    if "finetune" in metrics:
+        tune = metrics["finetune"]
+        error = tune["val_gain_standard_error"]
+        print(
+            f"fine-tune at {tune['lr']:g}: val gain {tune['val_gain']:+.4f} m, agent-clustered "
+            f"standard error {'-' if error is None else f'{error:.4f}'}: "
+            f"{'kept' if tune['kept'] else 'not kept, the merge is served'}"
+        )
     change = metrics["target_test"]["change_vs"]["constant_velocity"]
     verdict = "meets" if change is not None and change <= -0.05 else "misses"
     print(f"the bar (merged ADE at least 5 % below constant velocity on test): {verdict}")

@@ -303,6 +303,7 @@ def merged_outcome(
     summary: str,
 ) -> JobOutcome:
     """The merged state as a `merged` checkpoint file, with its lineage and metrics."""
+    evaluation = {**evaluation, **finetune_decision(result)}
     labels = [member["label"] for member in result.lineage["members"]]
     ids_by_label = dict(zip(labels, inputs.member_ids, strict=True))
     weights = (
@@ -348,6 +349,23 @@ def merged_outcome(
         metrics={**evaluation, "history": result.history},
         summary=summary,
     )
+
+
+def finetune_decision(result: MergeResult) -> dict[str, Any]:
+    """{"finetune": whether the fine-tune was kept, its val gain and that gain's standard
+    error} for a job that fine-tuned, else nothing: the user sees why a fine-tune that
+    gained a little on val was dropped, or kept."""
+    selected = result.lineage.get("selected", {})
+    if "finetune_kept" not in selected:
+        return {}
+    return {
+        "finetune": {
+            "kept": selected["finetune_kept"],
+            "lr": selected["finetune_lr"],
+            "val_gain": selected["finetune_val_gain"],
+            "val_gain_standard_error": selected["finetune_val_gain_standard_error"],
+        }
+    }
 
 
 def job_result(blobs: BlobStore, outcome: JobOutcome) -> JobResult:

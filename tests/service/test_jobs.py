@@ -393,6 +393,13 @@ def check_evaluation(metrics: dict, pool: dict, tiny_models, merged: Checkpoint)
             "constant_velocity",
             "best_member",
         }
+    # The fine-tune's decision: kept, the served model is it (its val gain over the merge);
+    # dropped, the served model is the merge.
+    tune = metrics["finetune"]
+    assert set(tune) == {"kept", "lr", "val_gain", "val_gain_standard_error"}
+    val = metrics["target_val"]
+    served_gain = val["merged_before_finetune"]["ade"] - val["merged"]["ade"]
+    assert served_gain == pytest.approx(tune["val_gain"] if tune["kept"] else 0.0, abs=1e-5)
 
 
 def submitted_params(env, body: dict) -> dict[str, Any]:

@@ -37,9 +37,10 @@ OFFSET_FRAME = 900_000
 
 def site_table(site: str, fraction: float, drop: float, seed: int) -> bytes:
     """The first `fraction` of the site's raw recording (in time) as an upload CSV, offset
-    and with `drop` of its rows missing."""
-    (path,) = get_domain(site).files["all"]
-    rows = np.loadtxt(data_root() / path)  # frame, agent, x, y
+    and with `drop` of its rows missing. A site of several recordings (univ) uploads its
+    longest: a user uploads one recording."""
+    recordings = [np.loadtxt(data_root() / path) for path in get_domain(site).files["all"]]
+    rows = max(recordings, key=len)  # frame, agent, x, y
     first, last = rows[:, 0].min(), rows[:, 0].max()
     kept_span = rows[:, 0] <= first + fraction * (last - first)
     keep = kept_span & (np.random.default_rng(seed).random(len(rows)) >= drop)

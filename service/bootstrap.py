@@ -1,10 +1,15 @@
-"""The main job (`make run` -> `immp quickstart`): a quick pool, the service, where to look.
+"""The main job (`make run` -> `immp quickstart`): the default pool, the service, where to look.
 
-On first start it pre-merges a QUICK checkpoint pool from the shipped data (three source
-domains, a few epochs on at most 1500 samples each, a smaller hidden size than the
-paper's 64, so it takes a couple of minutes on two CPU cores), then registers it through
-the service layer (the same checks as `POST /checkpoints`; known files are skipped) and
-serves on 127.0.0.1 with the embedded SQLite file in the data directory.
+On first start it pre-merges the DEFAULT checkpoint pool from the shipped data: DIPP (the
+backbone whose merges did best in Table 1) on three disjoint sources that together hold
+every shipped pedestrian recording (univ, the other four ETH-UCY scenes, CrowdNav's
+robot episodes), each for the experiment budget's 12 epochs on its WHOLE train split,
+keeping every 3rd epoch beside the best per metric. About 4 minutes on two quiet CPU
+cores, with a progress bar per source (README, "The main job's pool": what this pool, a
+pool of 6,000-window draws and the quick pool before them gave on the demo's target).
+Then it registers the pool through the service layer (the same checks as `POST
+/checkpoints`; known files are skipped) and serves on 127.0.0.1 with the embedded SQLite
+file in the data directory. THÖR stays out of the pool: it is the demo's unseen target.
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from immp_core.checkpoints import read_header
+from immp_core.experiment.budget import Budget
 from immp_core.pool import read_manifest
 from immp_core.pretrain import pretrain_domain
 from service import schema
@@ -28,27 +34,25 @@ from service.stores.metadata import MetadataStore, metadata_store_for_url
 from service.stores.records import Role
 from service.stores.sql import create_sql_engine
 
-QUICK_ARCHITECTURE = "gametheoretic"
-QUICK_CONFIG = {"hidden": 32}
-# Small ETH-UCY scenes: they share no recording with the demo's THÖR target.
-QUICK_SOURCES = ("zara1", "hotel", "eth")
-QUICK_EPOCHS = 3
-QUICK_EPOCH_SAMPLES = 1500
-POOL_FOLDER = "quick-pool"
+DEFAULT_POOL_ARCHITECTURE = "dipp"
+# Disjoint sources, none holding a recording of the demo's THÖR target.
+DEFAULT_POOL_SOURCES = ("univ", "ethucy-wo-univ", "crowdnav")
+POOL_FOLDER = "default-pool"
 TOKEN_FILE = "admin-token"
 
 
-def build_quick_pool(pool_dir: Path) -> None:
-    for domain in QUICK_SOURCES:
+def build_default_pool(pool_dir: Path) -> None:
+    budget = Budget()
+    for domain in DEFAULT_POOL_SOURCES:
         pretrain_domain(
-            QUICK_ARCHITECTURE,
+            DEFAULT_POOL_ARCHITECTURE,
             domain,
             pool_dir,
-            epochs=QUICK_EPOCHS,
-            interval=QUICK_EPOCHS,
+            epochs=budget.pretrain_epochs,
+            interval=budget.pool_interval(DEFAULT_POOL_ARCHITECTURE),
             seed=0,
-            config=QUICK_CONFIG,
-            epoch_samples=QUICK_EPOCH_SAMPLES,
+            batch_size=budget.batch_size,
+            epoch_samples=None,  # the whole train split, every epoch
             device="cpu",
             progress=True,
         )
@@ -102,10 +106,10 @@ def quickstart(args: argparse.Namespace) -> int:
     pool_dir = settings.state_dir / POOL_FOLDER
     if not read_manifest(pool_dir)["entries"]:
         print(
-            f"first start: pre-merging a quick '{QUICK_ARCHITECTURE}' pool from "
-            f"{', '.join(QUICK_SOURCES)} into {pool_dir} (a couple of minutes)"
+            f"first start: pre-merging the default '{DEFAULT_POOL_ARCHITECTURE}' pool from "
+            f"{', '.join(DEFAULT_POOL_SOURCES)} into {pool_dir} (minutes)"
         )
-        build_quick_pool(pool_dir)
+        build_default_pool(pool_dir)
     store = metadata_store_for_url(settings.db_url)
     blobs = blob_store_for_url(settings.blobs_url)
     new, known = register_pool(store, blobs, pool_dir, settings)

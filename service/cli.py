@@ -144,7 +144,7 @@ def register(subparsers: Any) -> None:
 
     # The main job and its walk-through (service/bootstrap.py, service/demo.py).
     quick_parser = subparsers.add_parser(
-        "quickstart", help="build a quick pool on first start, register it, serve (`make run`)"
+        "quickstart", help="build the default pool on first start, register it, serve (`make run`)"
     )
     quick_parser.add_argument("--host", default="127.0.0.1")
     quick_parser.add_argument("--port", type=int, default=8000)
@@ -159,7 +159,9 @@ def register(subparsers: Any) -> None:
     demo_parser.add_argument(
         "--state-dir", "--data-dir", dest="state_dir", type=Path, default=Path(".immp")
     )
-    demo_parser.add_argument("--epochs", type=int, default=5, help="merge-weight epochs")
+    demo_parser.add_argument(
+        "--epochs", type=int, default=None, help="merge-weight epochs (default: the API's)"
+    )
     demo_parser.set_defaults(handler=_demo)
 
     client_cli.register(subparsers)

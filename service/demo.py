@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -72,19 +73,22 @@ def _default_token(data_dir: Path) -> str:
     return path.read_text().strip()
 
 
-def run_demo(url: str, token: str, epochs: int = 5) -> str:
-    """The walk-through (any user token will do); returns the merged model's id."""
+def run_demo(url: str, token: str, epochs: int | None = None) -> str:
+    """The walk-through (any user token will do); returns the merged model's id. The job
+    runs with the API defaults (the tuned budget), or `epochs` merge epochs if given."""
     with ZooClient(url, token) as zoo:
         return _walk(zoo, epochs)
 
 
-def _walk(zoo: ZooClient, epochs: int) -> str:
+def _walk(zoo: ZooClient, epochs: int | None) -> str:
     members = [c for c in zoo.checkpoints() if c["selection"] not in ("init", "merged")]
     if not members:
         raise SystemExit("the pool is empty: register checkpoints first (`make run` does)")
-    architecture = members[0]["architecture"]
+    # The architecture most members share: a server may also hold an older, smaller pool.
+    counts = Counter(c["architecture"] for c in members)
+    architecture = max(sorted(counts), key=counts.__getitem__)
     domains = sorted({c["domain"] for c in members if c["architecture"] == architecture})
-    print(f"1. pool: {len(members)} '{architecture}' checkpoints from {', '.join(domains)}")
+    print(f"1. pool: {counts[architecture]} '{architecture}' checkpoints from {', '.join(domains)}")
 
     table = thor_table()
     print(f"2. uploading a target recording: THÖR {THOR_RUN.name}, {len(table)} bytes of CSV")
@@ -97,8 +101,8 @@ def _walk(zoo: ZooClient, epochs: int) -> str:
         "pool_filter": {"domains": domains},
         "method": "immp",
         "granularity": "module",
-        "epochs": epochs,
         "seed": 0,
+        **({} if epochs is None else {"epochs": epochs}),
     }
     print(f"3. POST /merge-jobs {json.dumps(request)}")
     job = zoo.watch_job(zoo.submit_job(**request)["id"])
@@ -107,11 +111,16 @@ def _walk(zoo: ZooClient, epochs: int) -> str:
     labels = {m["checkpoint_id"]: m["label"] for m in model["lineage"]["members"]}
     print(f"4. model {model['id']}: learned merge weights per checkpoint and module group")
     groups = sorted({g for weights in (model["weights"] or {}).values() for g in weights})
-    print("   " + " " * 28 + "".join(f"{g:>8s}" for g in groups))
+    # A staged merge (GameTheoretic) weighs forecaster checkpoints on `forecaster/...`
+    # columns only, and planner checkpoints on the others.
+    width = max((len(g) for g in groups), default=0) + 2
+    print("   " + " " * 28 + "".join(f"{g:>{width}s}" for g in groups))
     for checkpoint_id, weights in (model["weights"] or {}).items():
-        print(f"   {labels[checkpoint_id]:28s}" + "".join(f"{weights[g]:8.3f}" for g in groups))
+        cells = (f"{weights[g]:{width}.3f}" if g in weights else f"{'-':>{width}s}" for g in groups)
+        print(f"   {labels[checkpoint_id]:28s}" + "".join(cells))
     metrics = model["metrics"]["target_test"]
     best = model["metrics"]["best_member"]
+    change = metrics["change_vs"]["constant_velocity"]
     print(f"   target test ({metrics['samples']} samples):  ADE    FDE    MR     CR")
     for name, values in (
         ("merged", metrics["merged"]),
@@ -122,6 +131,8 @@ def _walk(zoo: ZooClient, epochs: int) -> str:
             f"   {name:34s}{values['ade']:.3f}  {values['fde']:.3f}  {values['mr']:.3f}  "
             f"{values['cr']:.4f}"
         )
+    if change is not None:
+        print(f"   the merged planner's ADE against constant velocity: {100 * change:+.1f} %")
 
     scene, truth = scene_at(table, 0.85)
     plan = zoo.plan(model["id"], [scene])["plans"][0]

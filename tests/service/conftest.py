@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import numpy as np
 import pytest
 import torch
 import uvicorn
@@ -49,7 +50,9 @@ from immp_core.checkpoints import (
     checkpoint_to_bytes,
     state_sha256,
 )
+from immp_core.data.domains import load_split
 from immp_core.models.registry import build
+from immp_core.pretrain import pretrain_on_samples
 from service import schema
 from service.app import create_app
 from service.auth import create_token
@@ -490,3 +493,35 @@ def upload_eth_dataset(env: ServiceEnv, lines: int = 2000, name: str = "hotel") 
 def eth_dataset() -> Callable[..., str]:
     """`upload_eth_dataset(env, lines=2000, name="hotel")` for test modules."""
     return upload_eth_dataset
+
+
+def pretrain_tiny_pool(
+    pool_dir: Path,
+    architecture: str,
+    domains: tuple[str, ...],
+    config: dict[str, Any],
+    train_samples: int = 300,
+    val_samples: int = 100,
+) -> Path:
+    """A really trained pool: one epoch per domain on the first samples of its splits."""
+    for domain in domains:
+        train, val = load_split(domain, "train"), load_split(domain, "val")
+        pretrain_on_samples(
+            architecture,
+            domain,
+            train.subset(np.arange(min(train_samples, len(train)))),
+            val.subset(np.arange(min(val_samples, len(val)))),
+            pool_dir,
+            epochs=1,
+            interval=1,
+            seed=0,
+            config=config,
+            progress=False,
+        )
+    return pool_dir
+
+
+@pytest.fixture(scope="session")
+def tiny_pool_of() -> Callable[..., Path]:
+    """`pretrain_tiny_pool` for test modules (they cannot import conftest by name in CI)."""
+    return pretrain_tiny_pool

@@ -11,12 +11,9 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import numpy as np
 import pytest
-from conftest import BACKENDS
+from conftest import BACKENDS, pretrain_tiny_pool
 
-from immp_core.data.domains import load_split
-from immp_core.pretrain import pretrain_on_samples
 from service.client import ZooClient
 from service.demo import THOR_FPS, scene_at, thor_table
 
@@ -29,22 +26,7 @@ TINY = {"hidden": 8}
 
 @pytest.fixture(scope="module")
 def trained_pool(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    pool_dir = tmp_path_factory.mktemp("pool")
-    for domain in SOURCES:
-        train, val = load_split(domain, "train"), load_split(domain, "val")
-        pretrain_on_samples(
-            "gametheoretic",
-            domain,
-            train.subset(np.arange(min(300, len(train)))),
-            val.subset(np.arange(min(100, len(val)))),
-            pool_dir,
-            epochs=1,
-            interval=1,
-            seed=0,
-            config=TINY,
-            progress=False,
-        )
-    return pool_dir
+    return pretrain_tiny_pool(tmp_path_factory.mktemp("pool"), "gametheoretic", SOURCES, TINY)
 
 
 def test_pool_upload_merge_plan_and_listing(service_env, trained_pool) -> None:

@@ -1,8 +1,8 @@
 """`immp quickstart` (`make run`) keeps its admin token off stdout (issue 12: the review
 found it printed there, where logs and terminals keep it).
 
-The quick pool is written beforehand (a tiny theta_0 and one member), so the run skips
-its minutes of pre-merging and goes straight to registering and serving.
+The default pool is written beforehand (a tiny theta_0 and one member), so the run skips
+its pre-merging and goes straight to registering and serving.
 """
 
 from __future__ import annotations

@@ -1,12 +1,12 @@
 """How well a DTPP checkpoint's learned cost picks among its leaves, on a real split.
 
-Prints the plan ADE of the cheapest leaf (what DTPP plans), of the best of its leaves
-for each sample (the oracle: what a perfect scorer would reach), of the leaves' mean
-under softmax(-cost), and of constant velocity on the same windows, each also as a ratio
-to constant velocity. A cheapest leaf far above the oracle means the leaves hold good
-plans that the scorer does not pick. Also printed: how often each leaf is the cheapest
-(leaf 0 is keep-keep, constant velocity plus its learned corrections); a cost that always
-picks one leaf makes the tree a single residual planner.
+Prints the plan ADE of the plan (the leaves' expectation under softmax(-cost)), of the
+cheapest leaf (DTPP's own choice), of the best of its leaves for each sample (the oracle:
+what a perfect scorer would reach), and of constant velocity on the same windows, each
+also as a ratio to constant velocity. A cheapest leaf far above the oracle means the
+leaves hold good plans that the scorer does not pick. Also printed: how often each leaf
+is the cheapest (leaf 0 is keep-keep, constant velocity plus its learned corrections); a
+cost that always picks one leaf makes the tree a single residual planner.
 Usage: python benchmarks/dtpp_scorer.py CHECKPOINT --domain zara2 [--split val]
 """
 
@@ -33,9 +33,9 @@ def main() -> None:
     if not isinstance(model, Dtpp):
         parser.error(f"checkpoint: {args.checkpoint} is not a DTPP planner")
     errors: dict[str, list[torch.Tensor]] = {
+        "plan (expectation)": [],
         "cheapest leaf": [],
         "oracle leaf": [],
-        "mean under softmax(-cost)": [],
         "constant velocity": [],
     }
     cheapest: list[torch.Tensor] = []
@@ -47,11 +47,10 @@ def main() -> None:
             def ade(plan: torch.Tensor, truth: torch.Tensor = truth) -> torch.Tensor:
                 return (plan - truth).norm(dim=-1).mean(-1)
 
-            weights = torch.softmax(-tree.cost, dim=-1)[..., None, None]
-            errors["cheapest leaf"].append(ade(tree.plan))
+            errors["plan (expectation)"].append(ade(tree.plan))
+            errors["cheapest leaf"].append(ade(tree.cheapest))
             cheapest.append(tree.cost.argmin(dim=-1))
             errors["oracle leaf"].append(ade(tree.leaves, truth.unsqueeze(1)).min(-1).values)
-            errors["mean under softmax(-cost)"].append(ade((weights * tree.leaves).sum(1)))
             errors["constant velocity"].append(ade(constant_velocity_plan(batch)))
     means = {name: float(torch.cat(parts).mean()) for name, parts in errors.items()}
     reference = means["constant velocity"]

@@ -51,7 +51,7 @@ def random_dtpp(config: dict | None = None) -> Dtpp:
     return model.eval()
 
 
-def test_children_share_their_branch_and_the_plan_is_the_cheapest_leaf(batch: Batch):
+def test_children_share_their_branch_and_the_plan_is_the_leaves_expectation(batch: Batch):
     model = random_dtpp()
     with torch.no_grad():
         tree = model.grow(batch)
@@ -68,7 +68,12 @@ def test_children_share_their_branch_and_the_plan_is_the_cheapest_leaf(batch: Ba
     assert (by_branch[:, 0, 0, :steps] - by_branch[:, 1, 0, :steps]).abs().amax() > 1e-3
     cheapest = tree.cost.argmin(-1)
     assert len(set(cheapest.tolist())) > 1  # the random cost does not always pick one leaf
-    torch.testing.assert_close(model(batch), tree.leaves[torch.arange(len(batch)), cheapest])
+    torch.testing.assert_close(tree.cheapest, tree.leaves[torch.arange(len(batch)), cheapest])
+    beliefs = torch.softmax(-tree.cost, -1)
+    expectation = torch.einsum("bl,blti->bti", beliefs, tree.leaves)
+    torch.testing.assert_close(model(batch), expectation, atol=1e-4, rtol=1e-4)
+    # The scorer is unsure on some windows, so the plan is not the cheapest leaf there.
+    assert (model(batch) - tree.cheapest).abs().amax() > 1e-2
 
 
 def test_untrained_tree_is_the_lattice_around_constant_velocity(batch: Batch):
@@ -90,6 +95,19 @@ def test_untrained_tree_is_the_lattice_around_constant_velocity(batch: Batch):
     branch_end = 0.5 * accel * (6 * step) ** 2
     velocity = 0.5 * accel * step**2 * (6**2 - 5**2)
     torch.testing.assert_close(fast, torch.full_like(fast, 2 * branch_end + 6 * velocity))
+
+
+def test_the_cost_can_prefer_a_side(batch: Batch):
+    """The signed lateral feature lets a scene-conditioned weight choose left over right."""
+    model = build("dtpp", TINY)
+    left, right = MANOEUVRES.index((0.0, 1.0)), MANOEUVRES.index((0.0, -1.0))
+    lateral = COST_FEATURES.index("lateral")
+    with torch.no_grad():
+        for sign, side in ((-1.0, left), (1.0, right)):
+            model.cost.base.zero_()
+            model.cost.base[lateral] = sign  # cost = -lateral: the leftmost leaf is cheapest
+            cheapest = model.grow(batch).cost.argmin(-1)
+            assert torch.equal(cheapest, torch.full_like(cheapest, side * len(MANOEUVRES) + side))
 
 
 def test_padded_neighbours_never_come_close(batch: Batch):
@@ -121,9 +139,10 @@ def test_every_term_of_the_loss_reaches_its_module(batch: Batch):
     model = build("dtpp", TINY)
     model.loss(batch, "planner").backward()
     grads = {name: p.grad for name, p in model.named_parameters()}
-    for head in ("tree.branch_head", "tree.child_head", "predictor.decoder.2", "cost.head.2"):
+    heads = ("tree.branch_head", "tree.child_head", "predictor.decoder.2", "cost.head.2")
+    for head in (*heads, "cost.latent.2"):
         assert grads[f"{head}.weight"].abs().sum() > 0, head
-    # The expected-error term moves the base weights of every cost feature.
+    # The cross-entropy term moves the base weights of every cost feature.
     assert (grads["cost.base"].abs() > 0).all()
     assert len(COST_FEATURES) == grads["cost.base"].numel()
 
@@ -152,19 +171,22 @@ def test_collision_term_is_the_expected_chomp_cost_of_the_leaves(batch: Batch):
     torch.testing.assert_close(gap, (1.0 - model.config.collision_weight) * expected)
 
 
-def test_cost_term_is_the_expected_ade_of_the_leaves_under_the_scorer(batch: Batch):
+def test_cost_term_is_the_cross_entropy_against_the_closest_leaf(batch: Batch):
+    """DTPP's maximum-entropy cost learning: -log softmax(-cost) of the expert leaf."""
     model = random_dtpp()
     doubled = Dtpp(replace(model.config, cost_weight=2 * model.config.cost_weight))
     doubled.load_state_dict(model.state_dict())
     with torch.no_grad():
         tree = model.grow(batch)
         errors = (tree.leaves - batch.ego_future.unsqueeze(1)).norm(dim=-1).mean(-1)
-        expected = (torch.softmax(-tree.cost, -1) * errors).sum(-1).mean()
+        expert = errors.argmin(-1)
+        log_beliefs = torch.log_softmax(-tree.cost, -1)
+        expected = -log_beliefs[torch.arange(len(batch)), expert].mean()
         gap = doubled.eval().loss(batch, "planner") - model.loss(batch, "planner")
     torch.testing.assert_close(gap, model.config.cost_weight * expected)
 
 
-def test_the_executed_leaf_is_imitated_beside_the_closest_one(batch: Batch):
+def test_the_executed_plan_is_imitated_beside_the_closest_leaf(batch: Batch):
     model = random_dtpp({"cost_weight": 0.0, "prediction_weight": 0.0, "collision_weight": 0.0})
     with torch.no_grad():
         tree = model.grow(batch)

@@ -174,8 +174,10 @@ def test_padded_neighbours_change_nothing(name: str, batch: Batch):
     with torch.no_grad():
         plan = model(batch)
         padded = model(with_padding(batch, 3))
-    # float32 rounding only: plans reach ~12 m, where 1e-5 is a few ulps.
-    torch.testing.assert_close(padded, plan, atol=1e-5, rtol=2e-6)
+    # float32 rounding only: plans reach ~12 m, where 1e-5 is a few ulps. DTPP's plan
+    # weighs 25 leaves by softmax(-cost), and the random cost's rounding moves the weights.
+    tolerance = 1e-4 if name == "dtpp" else 1e-5
+    torch.testing.assert_close(padded, plan, atol=tolerance, rtol=2e-6)
 
 
 @pytest.mark.parametrize("name", BACKBONES)

@@ -6,7 +6,8 @@ Kept from DTPP: LSTM history encoders for the ego and for the other agents, a Tr
 encoder over the [ego, agents] tokens for interaction, a TREE of candidate ego plans, a
 prediction of every neighbour's future CONDITIONED on each first-stage branch of the
 tree, and a learned cost that scores every leaf from interpretable features weighted by
-scene-conditioned weights; the plan is the cheapest leaf.
+scene-conditioned weights. Changed: the plan is the leaves' expectation under the cost, not
+the cheapest leaf (below).
 
 The tree: the first stage has one branch per manoeuvre (keep, speed up, slow down, turn
 left, turn right: a constant acceleration of `lattice_acceleration` m/s^2 along or across
@@ -17,30 +18,37 @@ its parent) refine every anchor with learned per-step corrections. Every candida
 residual over constant velocity (plan = constant-velocity extrapolation + residual).
 
 The cost of a leaf is sum_f w_f(scene) * feature_f, with features: mean distance from
-constant velocity, progress along the heading at the horizon, mean acceleration, mean
-jerk, and mean proximity to the neighbours' futures predicted under the leaf's branch
-(exp(-d^2 / 2 sigma^2), sigma = 0.6 m, the closest neighbour per step). The weights are
-learned offsets, conditioned on the ego's interaction token, from a learned base that
-starts at (1, 0, 0, 0, 0): an untrained cost ranks leaves by their distance from
-constant velocity alone, and every head starts at zero, so theta_0's cheapest leaf is
-the keep-keep leaf with zero residual and theta_0 plans exactly like constant velocity.
+constant velocity, progress along the heading at the horizon, signed lateral offset at
+the horizon (left of the heading positive), mean acceleration, mean jerk, and mean
+proximity to the neighbours' futures predicted under the leaf's branch (exp(-d^2 / 2
+sigma^2), sigma = 0.6 m, the closest neighbour per step); plus one learned latent
+feature of the leaf's residual and the ego's token, which can tell apart leaves the six
+hand-made features rate alike. The weights are learned offsets, conditioned on the ego's
+interaction token, from a learned base that starts at (1, 0, 0, 0, 0, 0): an untrained
+cost ranks leaves by their distance from constant velocity alone, and every head (the
+latent feature's too) starts at zero.
+
+The plan is the leaves' expectation under softmax(-cost), the scorer's distribution over
+which leaf the ego will follow; the cheapest leaf (`Tree.cheapest`) is DTPP's own choice.
+A choice of one leaf is a bet on one mode: with pedestrians' uncertain futures the
+cheapest leaf of a trained tree planned no better than constant velocity (README,
+"DTPP's cost and plan"), while the expectation is the estimate of least squared error
+given the scorer's beliefs. At theta_0 the lattice is symmetric (each manoeuvre has its
+mirror, with the same deviation), so the expectation is constant velocity up to rounding.
 
 Loss (`planner`, the only stage; prediction and plan train jointly like DIPP):
   imitation of the leaf closest to the ego's future (by ADE, chosen without gradient):
       trains the tree decoders winner-take-all, so the leaves spread over the modes;
-  + imitation of the cheapest leaf, the plan that is executed;
-  + `cost_weight` x the expected ADE of the leaves under softmax(-cost): the cost learns
-      to put its minimum on the leaf of least expected error. (DTPP's maximum-entropy
-      learning, cross-entropy against the closest leaf as the expert, learns which leaf
-      is most likely the closest instead; with pedestrians' uncertain futures its
-      favourite was a far-off mode, and the cheapest leaf planned worse than constant
-      velocity on the sources' own val split: README, "DTPP's cost".)
+  + imitation of the plan, the expectation that is executed: it trains the leaves and the
+      cost together;
+  + `cost_weight` x DTPP's maximum-entropy cost learning: the cross-entropy of
+      softmax(-cost) against the closest leaf as the expert, so the scorer's distribution
+      is the probability that each leaf is the closest;
   + `prediction_weight` x masked imitation of the neighbours' futures predicted under
       the closest leaf's branch (the branch the ego actually took);
   + `collision_weight` x the CHOMP cost (threshold 0.6 m, as the other backbones) of the
       leaves against the neighbours' true futures, averaged under softmax(-cost): it
-      pushes both the colliding leaves away and the scorer off them, and equals the
-      plan's own CHOMP cost when the scorer is sure.
+      pushes both the colliding leaves away and the scorer off them.
 Left out, for robot scenes without maps: the route and map encoders, the query-centric
 re-encoding per tree node, and the sampling of lattice trees from a reference path.
 """
@@ -70,7 +78,7 @@ from immp_core.models.registry import register
 # Unit accelerations in the ego frame (+x along the heading): keep, speed up, slow down,
 # left, right. "Keep" first: leaf 0 (keep, keep) is constant velocity plus corrections.
 MANOEUVRES = ((0.0, 0.0), (1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0))
-COST_FEATURES = ("deviation", "progress", "acceleration", "jerk", "proximity")
+COST_FEATURES = ("deviation", "progress", "lateral", "acceleration", "jerk", "proximity")
 PROXIMITY_SIGMA = 0.6  # metres, the collision threshold of the metrics and of CHOMP
 # Norms are floored before the square root (as in `losses`): a zero residual has no
 # gradient direction, and the untrained keep-keep leaf is exactly that.
@@ -205,7 +213,8 @@ class ConditionalPredictor(nn.Module):
 
 
 class LearnedCost(nn.Module):
-    """Cost (B, L) of every leaf: features weighted by scene-conditioned learned weights."""
+    """Cost (B, L) of every leaf: features weighted by scene-conditioned learned weights,
+    plus a learned latent feature of the leaf's residual and the scene."""
 
     def __init__(self, hidden: int) -> None:
         super().__init__()
@@ -213,13 +222,22 @@ class LearnedCost(nn.Module):
         prior[COST_FEATURES.index("deviation")] = 1.0
         self.base = nn.Parameter(prior)
         self.head = _mlp(hidden, hidden, len(COST_FEATURES))
+        self.latent = _mlp(hidden + 2 * PRED_STEPS, hidden, 1)
 
     def weights(self, ego: torch.Tensor) -> torch.Tensor:
         """(B, H) ego token -> (B, F) feature weights."""
         return self.base + self.head(ego)
 
-    def forward(self, ego: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
-        return (features * self.weights(ego).unsqueeze(1)).sum(-1)
+    def forward(
+        self, ego: torch.Tensor, features: torch.Tensor, residuals: torch.Tensor
+    ) -> torch.Tensor:
+        """ego (B, H), features (B, L, F), residuals (B, L, 12, 2) -> cost (B, L)."""
+        weighted = (features * self.weights(ego).unsqueeze(1)).sum(-1)
+        leaves = residuals.shape[1]
+        latent = self.latent(
+            torch.cat([ego.unsqueeze(1).expand(-1, leaves, -1), residuals.flatten(-2)], dim=-1)
+        )
+        return weighted + latent.squeeze(-1)
 
 
 def cost_features(
@@ -248,6 +266,7 @@ def cost_features(
         [
             _norm(residuals).mean(-1),
             plans[..., -1, 0],
+            plans[..., -1, 1],
             _norm(acceleration).mean(-1),
             _norm(jerk).mean(-1),
             nearest.mean(-1),
@@ -266,8 +285,18 @@ class Tree:
     predictions: torch.Tensor  # (B, M, K, 12, 2) neighbours' futures under each branch
 
     @property
+    def beliefs(self) -> torch.Tensor:
+        """(B, L) softmax(-cost): the scorer's probability that each leaf is followed."""
+        return torch.softmax(-self.cost, dim=-1)
+
+    @property
     def plan(self) -> torch.Tensor:
-        """(B, 12, 2) the cheapest leaf."""
+        """(B, 12, 2) the leaves' expectation under the scorer's beliefs."""
+        return (self.beliefs[..., None, None] * self.leaves).sum(1)
+
+    @property
+    def cheapest(self) -> torch.Tensor:
+        """(B, 12, 2) the cheapest leaf, DTPP's own choice of one plan."""
         best = self.cost.argmin(dim=-1)
         # shape[0], not len(): a traced export must not fix the batch size.
         return self.leaves[torch.arange(best.shape[0], device=best.device), best]
@@ -318,7 +347,8 @@ class Dtpp(Planner):
         )
         predictions = self.predictor(encoded[:, 1:], branch_plans, neighbor_baseline)
         features = cost_features(residuals, plans, predictions, batch.neighbor_mask)
-        return Tree(plans.flatten(1, 2), self.cost(scene, features), predictions)
+        cost = self.cost(scene, features, residuals.flatten(1, 2))
+        return Tree(plans.flatten(1, 2), cost, predictions)
 
     def forward(self, batch: Batch) -> torch.Tensor:
         return self.grow(batch).plan
@@ -332,9 +362,8 @@ class Dtpp(Planner):
         imitation = imitation_loss(
             self.config.imitation_loss, tree.leaves[rows, closest], batch.ego_future
         ) + imitation_loss(self.config.imitation_loss, tree.plan, batch.ego_future)
-        scorer = torch.softmax(-tree.cost, dim=-1)
-        # The errors are constants here: the leaves learn the truth from the imitation terms.
-        expected_error = (scorer * errors.detach()).sum(-1).mean()
+        # DTPP's maximum-entropy cost learning, the closest leaf as the expert.
+        expert = nn.functional.cross_entropy(-tree.cost, closest)
         branch = closest // len(MANOEUVRES)
         prediction = imitation_loss(
             self.config.imitation_loss,
@@ -345,10 +374,10 @@ class Dtpp(Planner):
         collisions = chomp_collision_costs(
             tree.leaves, batch.neighbor_future.unsqueeze(1), batch.neighbor_future_mask.unsqueeze(1)
         )  # (B, L)
-        collision = (scorer * collisions).sum(-1).mean()
+        collision = (tree.beliefs * collisions).sum(-1).mean()
         return (
             imitation
-            + self.config.cost_weight * expected_error
+            + self.config.cost_weight * expert
             + self.config.prediction_weight * prediction
             + self.config.collision_weight * collision
         )

@@ -357,8 +357,9 @@ class Dtpp(Planner):
         check_stage(self, stage)
         tree = self.grow(batch)
         rows = torch.arange(len(batch), device=tree.leaves.device)
-        errors = _norm(tree.leaves - batch.ego_future.unsqueeze(1)).mean(-1)  # (B, L)
-        closest = errors.detach().argmin(dim=-1)  # (B,) the expert leaf
+        # Only the expert's index is needed, so its errors build no autograd graph.
+        errors = _norm(tree.leaves.detach() - batch.ego_future.unsqueeze(1)).mean(-1)  # (B, L)
+        closest = errors.argmin(dim=-1)  # (B,) the expert leaf
         imitation = imitation_loss(
             self.config.imitation_loss, tree.leaves[rows, closest], batch.ego_future
         ) + imitation_loss(self.config.imitation_loss, tree.plan, batch.ego_future)

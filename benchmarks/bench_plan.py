@@ -2,19 +2,22 @@
 
 A merged-model stand-in (the GameTheoretic planner at the paper's hidden size 64) is
 registered in a fresh data directory, `immp serve` runs it in a child process on
-127.0.0.1, and real THÖR scenes are planned one scene per request. Each client thread has
-its own keep-alive connection, through two clients: `http` is the standard library's
-http.client (a thin client, as a robot's would be: this machine's 2 cores run the clients
-too, and ZooClient's httpx costs several times the server's own work per request), and
-`ZooClient` is the package's client. The same scenes go through `plan_world` in this
-process with the same number of threads: one scene per call from as many threads, and
-(the target's baseline at 32 clients) batches of 32 scenes per forward. Both sides run
-with OMP_WAIT_POLICY=PASSIVE, as every `immp` verb does. Printed: p50 / p99 latency and
-throughput of each, the CPU time per request of the server and of this process and the
-mean scenes per server forward (its /metrics) for the HTTP rows, and the two target
-ratios, both from this one run. Not a test.
+127.0.0.1 (once per `--workers` count, 1 and 2 by default), and real THÖR scenes are
+planned one scene per request. Each client thread has its own keep-alive connection,
+through two clients: `http` is the standard library's http.client (a thin client, as a
+robot's would be: this machine's 2 cores run the clients too, and ZooClient's httpx
+costs several times the server's own work per request), and `ZooClient` is the
+package's client. The baselines are the same scenes planned in this process at its
+best: the eager model (`plan_world`) and its TorchScript trace (what the server runs),
+each at 1 thread and at torch's default, one scene per call (the 1-client baseline: the
+lowest p50) and 32 scenes per call (the 32-client baseline: the highest throughput).
+Both sides run with OMP_WAIT_POLICY=PASSIVE, as every `immp` verb does. Printed: p50 /
+p99 latency and throughput of each, the CPU time per request of the server (all its
+processes) and of this process and, with one worker, the mean scenes per server forward
+(its /metrics) for the HTTP rows, and the two target ratios per worker count, all from
+this one run. Not a test.
 
-    .venv/bin/python benchmarks/bench_plan.py [--requests 200]
+    .venv/bin/python benchmarks/bench_plan.py [--requests 200] [--workers 1,2]
 """
 
 from __future__ import annotations
@@ -42,7 +45,8 @@ import torch
 from served import Server, running_server
 
 from immp_core.checkpoints import Checkpoint, CheckpointMeta, checkpoint_to_bytes, read_header
-from immp_core.planning import Scene, plan_world
+from immp_core.export import traced_planner, world_frame_inputs
+from immp_core.planning import Scene, plan_world, scene_arrays
 from immp_core.pretrain import initial_checkpoint
 from service import schema
 from service.auth import create_token
@@ -175,25 +179,74 @@ def run_clients(
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--requests", type=int, default=200, help="requests per setting")
+    parser.add_argument(
+        "--workers",
+        default="1,2",
+        help="comma-separated `immp serve --workers` counts, each measured in turn",
+    )
     args = parser.parse_args()
 
     table = thor_table()
     scenes_json = [scene_at(table, f)[0] for f in np.linspace(0.05, 0.9, 16)]
+    scenes = [Scene(s["ego_history"], [n["history"] for n in s["neighbors"]]) for s in scenes_json]
     with tempfile.TemporaryDirectory() as tmp:
         model_id, token, merged = register_model(Path(tmp) / "immp")
-        with running_server(Path(tmp) / "immp") as server:
-            measure(server, model_id, token, merged, scenes_json, args.requests)
+        print(
+            f"torch threads {torch.get_num_threads()} here (the server plans at "
+            f"IMMP_PLAN_THREADS, default {Settings.model_fields['plan_threads'].default}), "
+            f"{args.requests} requests of 1 scene each, "
+            f"OMP_WAIT_POLICY={os.environ['OMP_WAIT_POLICY']}, "
+            f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs, "
+            f"server HTTP parser {server_http_stack()}"
+        )
+        print(
+            f"{'clients':>7s} {'path':>26s} {'p50 ms':>8s} {'p99 ms':>8s} {'scenes/s':>9s} "
+            f"{'server CPU ms/req':>18s} {'client CPU ms/req':>18s} {'scenes/forward':>14s}"
+        )
+        over_http: dict[tuple[int, str], tuple[float, float]] = {}
+        for workers in (int(count) for count in args.workers.split(",")):
+            with running_server(Path(tmp) / "immp", workers=workers) as server:
+                over_http |= measure_http(
+                    server, workers, model_id, token, scenes_json, args.requests
+                )
+    singles, batched = measure_in_process(merged, scenes, args.requests)
+    single_name = min(singles, key=singles.__getitem__)
+    batched_name = max(batched, key=batched.__getitem__)
+    print(
+        f"baselines: 1 scene per call {single_name} (p50 {singles[single_name]:.2f} ms), "
+        f"{max(CLIENTS)} per call {batched_name} ({batched[batched_name]:.1f} scenes/s)"
+    )
+    # The same ratios against the eager model at torch's default threads, the baseline of
+    # this bench before the server planned through the trace.
+    eager_name = f"in-process eager {torch.get_num_threads()}t"
+    for against, (single, many) in (
+        ("best", (single_name, batched_name)),
+        ("eager default", (eager_name, eager_name)),
+    ):
+        for name in dict.fromkeys(name for _, name in over_http):
+            latency_ratio = over_http[1, name][0] / singles[single]
+            throughput_ratio = over_http[max(CLIENTS), name][1] / batched[many]
+            print(
+                f"{name} against {against}: 1 client: http p50 / in-process p50 = "
+                f"{latency_ratio:.2f}x (target <= 2x); {max(CLIENTS)} clients: http scenes/s / "
+                f"in-process batched scenes/s = {throughput_ratio:.2f} (target >= 0.50)"
+            )
 
 
-def measure(
+def row(clients: int, name: str, latencies: list[float], rate: float, tail: str = "") -> None:
+    p50, p99 = percentile_ms(latencies, 50), percentile_ms(latencies, 99)
+    print(f"{clients:7d} {name:>26s} {p50:8.2f} {p99:8.2f} {rate:9.1f}{tail}")
+
+
+def measure_http(
     server: Server,
+    workers: int,
     model_id: str,
     token: str,
-    merged: Checkpoint,
     scenes_json: list[dict],
     requests: int,
-) -> None:
-    scenes = [Scene(s["ego_history"], [n["history"] for n in s["neighbors"]]) for s in scenes_json]
+) -> dict[tuple[int, str], tuple[float, float]]:
+    """(clients, path) -> (p50 s, scenes/s) over HTTP, each row printed as it is measured."""
     bodies = [json.dumps({"model_id": model_id, "scenes": [s]}).encode() for s in scenes_json]
     # One connection per client thread, as robots would have, made before the clock starts.
     thin = [ThinClient(server.url, token) for _ in range(max(CLIENTS))]
@@ -205,29 +258,15 @@ def measure(
     def over_zoo_client(client: int, i: int) -> None:
         zoos[client].plan(model_id, [scenes_json[i % len(scenes_json)]])
 
-    model = merged.build_model()
-
-    def in_process(_client: int, i: int) -> None:
-        plan_world(model, [scenes[i % len(scenes)]])
-
     for client in range(max(CLIENTS)):
         over_http(client, client)  # connects; the first also builds the model
         over_zoo_client(client, client)
-    in_process(0, 0)
-    print(
-        f"torch threads {torch.get_num_threads()}, {requests} requests of 1 scene each, "
-        f"OMP_WAIT_POLICY={os.environ['OMP_WAIT_POLICY']}, "
-        f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs, "
-        f"server HTTP parser {server_http_stack()}"
-    )
-    print(
-        f"{'clients':>7s} {'path':>18s} {'p50 ms':>8s} {'p99 ms':>8s} {'scenes/s':>9s} "
-        f"{'server CPU ms/req':>18s} {'client CPU ms/req':>18s} {'scenes/forward':>14s}"
-    )
+    for _ in range(4 * workers):  # every worker builds its model before the clock starts
+        over_http(0, 0)
     results = {}
-    paths = (("http", over_http), ("http ZooClient", over_zoo_client), ("in-process", in_process))
     for clients in CLIENTS:
-        for name, call in paths:
+        for path, call in (("http", over_http), ("http ZooClient", over_zoo_client)):
+            name = f"{path} {workers}w"
             server_cpu, client_cpu = server.cpu_seconds(), time.process_time()
             carried, forwards = forward_totals(server.url)
             latencies, wall = run_clients(clients, requests, call)
@@ -236,36 +275,58 @@ def measure(
                 (time.process_time() - client_cpu) / requests * 1e3,
             )
             carried_now, forwards_now = forward_totals(server.url)
-            per_forward = (carried_now - carried) / max(forwards_now - forwards, 1)
-            p50, p99 = percentile_ms(latencies, 50), percentile_ms(latencies, 99)
-            results[clients, name] = p50, requests / wall
-            cpu = (
-                ""
-                if name == "in-process"
-                else f" {server_cpu:18.3f} {client_cpu:18.3f} {per_forward:14.1f}"
+            # /metrics is one worker's own: the mean is read with one worker only.
+            per_forward = (
+                f"{(carried_now - carried) / max(forwards_now - forwards, 1):14.1f}"
+                if workers == 1
+                else f"{'-':>14s}"
             )
-            print(f"{clients:7d} {name:>18s} {p50:8.2f} {p99:8.2f} {requests / wall:9.1f}{cpu}")
+            results[clients, name] = percentile_ms(latencies, 50), requests / wall
+            tail = f" {server_cpu:18.3f} {client_cpu:18.3f} {per_forward}"
+            row(clients, name, latencies, requests / wall, tail)
+    return results
+
+
+def measure_in_process(
+    merged: Checkpoint, scenes: list[Scene], requests: int
+) -> tuple[dict[str, float], dict[str, float]]:
+    """The baselines, this process at its best: the eager model (`plan_world`) and its trace
+    (what the server runs), at 1 thread and torch's default; per variant the p50 ms of one
+    scene per call and the scenes/s of 32 scenes per call."""
+    model = merged.build_model()
+    traced = traced_planner(model)
+
+    def eager(batch: list[Scene]) -> None:
+        plan_world(model, batch)
+
+    def in_trace(batch: list[Scene]) -> None:
+        with torch.inference_mode():
+            traced(*world_frame_inputs(scene_arrays(batch)))
+
+    singles: dict[str, float] = {}
+    batched: dict[str, float] = {}
     batch = [scenes[i % len(scenes)] for i in range(max(CLIENTS))]
-    started = time.process_time()
-    latencies, wall = run_clients(
-        1, requests // len(batch) + 1, lambda _c, _i: plan_world(model, batch)
-    )
-    batched_cpu = (time.process_time() - started) / (len(latencies) * len(batch)) * 1e3
-    batched_rate = len(latencies) * len(batch) / wall
-    p50, p99 = percentile_ms(latencies, 50), percentile_ms(latencies, 99)
-    name = f"in-process x{len(batch)}"
-    print(
-        f"{max(CLIENTS):7d} {name:>18s} {p50:8.2f} {p99:8.2f} {batched_rate:9.1f} "
-        f"{'':18s} {batched_cpu:18.3f} (per scene)"
-    )
-    for name in ("http", "http ZooClient"):
-        latency_ratio = results[1, name][0] / results[1, "in-process"][0]
-        throughput_ratio = results[max(CLIENTS), name][1] / batched_rate
-        print(
-            f"{name}: 1 client: http p50 / in-process p50 = {latency_ratio:.2f}x (target <= 2x); "
-            f"{max(CLIENTS)} clients: http scenes/s / in-process batched scenes/s = "
-            f"{throughput_ratio:.2f} (target >= 0.50)"
-        )
+    default_threads = torch.get_num_threads()
+    for threads in sorted({1, default_threads}):
+        torch.set_num_threads(threads)
+        for path, plan in (("eager", eager), ("traced", in_trace)):
+            name = f"in-process {path} {threads}t"
+            plan(batch)
+            latencies, wall = run_clients(
+                1, requests, lambda _c, i, plan=plan: plan([scenes[i % len(scenes)]])
+            )
+            singles[name] = percentile_ms(latencies, 50)
+            row(1, name, latencies, requests / wall)
+            started = time.process_time()
+            latencies, wall = run_clients(
+                1, requests // len(batch) + 1, lambda _c, _i, plan=plan: plan(batch)
+            )
+            per_scene_cpu = (time.process_time() - started) / (len(latencies) * len(batch)) * 1e3
+            batched[name] = len(latencies) * len(batch) / wall
+            tail = f" {'':18s} {per_scene_cpu:18.3f} (per scene)"
+            row(max(CLIENTS), f"{name} x{len(batch)}", latencies, batched[name], tail)
+    torch.set_num_threads(default_threads)
+    return singles, batched
 
 
 if __name__ == "__main__":

@@ -44,19 +44,34 @@ class Server:
         return int(line.split()[1]) / 1024  # kB
 
     def cpu_seconds(self) -> float:
-        """CPU time the server process has used so far (user + system, all its threads)."""
-        fields = Path(f"/proc/{self.pid}/stat").read_text().rpartition(")")[2].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        """CPU time the server has used so far (user + system, all threads of the server
+        process and of its live child processes: `--workers`)."""
+        return sum(_cpu_seconds(pid) for pid in _process_tree(self.pid))
+
+
+def _process_tree(pid: int) -> list[int]:
+    """`pid` and its live descendants (Linux /proc)."""
+    tree, index = [pid], 0
+    while index < len(tree):
+        for task in Path(f"/proc/{tree[index]}/task").iterdir():
+            tree.extend(int(child) for child in (task / "children").read_text().split())
+        index += 1
+    return tree
+
+
+def _cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 @contextmanager
-def running_server(data_dir: Path) -> Iterator[Server]:
-    """`immp serve --data-dir data_dir` on a free loopback port; it stops after."""
+def running_server(data_dir: Path, workers: int = 1) -> Iterator[Server]:
+    """`immp serve --data-dir data_dir --workers N` on a free loopback port; it stops after."""
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
     log = (data_dir / "server.log").open("wb")
-    command = ["serve", "--port", str(port), "--data-dir", str(data_dir)]
+    command = ["serve", "--port", str(port), "--data-dir", str(data_dir), "--workers", str(workers)]
     server = subprocess.Popen(
         [sys.executable, "-m", "immp_core.cli", *command],
         cwd=REPO,

@@ -20,6 +20,7 @@ from __future__ import annotations
 import io
 import warnings
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -27,6 +28,7 @@ from immp_core import OBS_STEPS, PRED_STEPS
 from immp_core.data.batch import Batch
 from immp_core.data.samples import MIN_HEADING_DISPLACEMENT
 from immp_core.models.base import Planner
+from immp_core.planning import SceneArrays
 
 PADDING_ROWS = 2
 
@@ -89,14 +91,31 @@ def example_inputs(scenes: int = 2, neighbors: int = 3) -> tuple[torch.Tensor, t
     return ego, others
 
 
-def to_torchscript(planner: Planner) -> bytes:
-    """The bytes of a TorchScript file of `planner` behind `WorldFramePlanner`."""
+def traced_planner(planner: Planner) -> torch.jit.ScriptModule:
+    """`planner` behind `WorldFramePlanner`, traced to TorchScript (in memory).
+
+    One call runs the whole forward in TorchScript's interpreter instead of hundreds of
+    Python-level operator calls, which is what a small batch's forward spends its time on.
+    """
     wrapper = WorldFramePlanner(planner)
     with torch.no_grad(), warnings.catch_warnings():
         # The trace keeps `final_hidden`'s "some rows present" branch; an LSTM over zero
         # rows gives the same zeros, so scenes with no neighbours plan alike (tested).
         warnings.simplefilter("ignore", torch.jit.TracerWarning)
-        traced = torch.jit.trace(wrapper, example_inputs(), check_trace=False)
+        # torch 2.13 marks TorchScript deprecated; the pinned torch still runs it fully.
+        warnings.simplefilter("ignore", DeprecationWarning)
+        return torch.jit.trace(wrapper, example_inputs(), check_trace=False)
+
+
+def to_torchscript(planner: Planner) -> bytes:
+    """The bytes of a TorchScript file of `planner` behind `WorldFramePlanner`."""
     buffer = io.BytesIO()
-    torch.jit.save(traced, buffer)
+    torch.jit.save(traced_planner(planner), buffer)
     return buffer.getvalue()
+
+
+def world_frame_inputs(arrays: SceneArrays) -> tuple[torch.Tensor, torch.Tensor]:
+    """Checked scenes as the traced planner's inputs: NaN for every absent point."""
+    ego = np.where(arrays.ego_mask[..., None], arrays.ego_points, np.nan)
+    neighbors = np.where(arrays.neighbor_mask[..., None], arrays.neighbor_points, np.nan)
+    return torch.from_numpy(ego), torch.from_numpy(neighbors)

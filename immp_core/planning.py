@@ -180,8 +180,13 @@ def local_plans(model: Planner, batch: Batch) -> np.ndarray:
 
 def world_plans(local: np.ndarray, origin: np.ndarray, heading: np.ndarray) -> np.ndarray:
     """Ego-frame plans mapped back to the world; SceneError if one is not finite."""
-    plans = to_world(local, origin, heading)
-    # Bounded inputs keep float32 finite; a model that still overflows must not answer null.
+    return finite_plans(to_world(local, origin, heading))
+
+
+def finite_plans(plans: np.ndarray) -> np.ndarray:
+    """(S, 12, 2) world-frame plans as they are; SceneError naming a scene whose plan is not
+    finite (bounded inputs keep float32 finite; a model that still overflows must not
+    answer null)."""
     bad = ~np.isfinite(plans).all(axis=(1, 2))
     if bad.any():
         raise SceneError(f"scenes[{int(np.argmax(bad))}]: the model's plan is not finite")

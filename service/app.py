@@ -81,6 +81,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         blob_store,
         app.state.model_cache,
         on_forward=app.state.request_metrics.plan_forward_scenes.observe,
+        threads=settings.plan_threads,
     )
     app.state.known_tokens = known_tokens(metadata_store)
     # Added last is outermost: metrics also count the 413s of the body limit, and a body

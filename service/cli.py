@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from datetime import timedelta
 from pathlib import Path
@@ -35,6 +36,16 @@ def _state_dir_option(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected 1 or more, got {value}")
+    return value
+
+
 def serve(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -44,11 +55,20 @@ def serve(args: argparse.Namespace) -> int:
     settings.check_production()
     # Checked here too so the refusal is one line naming the fix, not a startup traceback.
     metadata_store_for_url(settings.db_url).verify_schema(settings.upgrade_command)
-    app = create_app(settings)
-    if args.uds is not None:
-        uvicorn.run(app, uds=str(args.uds), log_level="info")
-    else:
-        uvicorn.run(app, host=args.host, port=args.port, log_level="info")
+    where: dict[str, Any] = (
+        {"uds": str(args.uds)} if args.uds is not None else {"host": args.host, "port": args.port}
+    )
+    if args.workers == 1:
+        uvicorn.run(create_app(settings), log_level="info", **where)
+        return 0
+    # Each worker process builds its own app, so it reads the settings from the environment
+    # (IMMP_*): the state directory given here goes there too. Workers are replicas of one
+    # service: they share the database and blobs, each has its own model cache and forward
+    # thread, and each answers /metrics for itself.
+    os.environ["IMMP_STATE_DIR"] = str(settings.state_dir)
+    uvicorn.run(
+        "service.app:create_app", factory=True, workers=args.workers, log_level="info", **where
+    )
     return 0
 
 
@@ -108,6 +128,12 @@ def register(subparsers: Any) -> None:
     serve_parser.add_argument("--port", type=int, default=8000)
     serve_parser.add_argument(
         "--uds", type=Path, default=None, help="listen on this Unix socket instead of host:port"
+    )
+    serve_parser.add_argument(
+        "--workers",
+        type=_positive_int,
+        default=1,
+        help="server processes on the one socket (default 1; each plans on its own core)",
     )
     _state_dir_option(serve_parser)
     serve_parser.set_defaults(handler=serve)

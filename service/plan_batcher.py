@@ -5,7 +5,9 @@ forward together (up to MAX_BATCH_SCENES scenes): one client pays no waiting tim
 clients share forwards. Each request's scenes are checked and moved into their ego
 frames on their own, so a bad scene fails its own request only, and a scene's plan is
 the one it gets when planned alone. One worker thread runs every forward: the event loop
-never runs one, and concurrent requests never oversubscribe the torch threads.
+never runs one, and concurrent requests never oversubscribe the torch threads. The
+forward is the model's TorchScript trace (immp_core/export.py), which plans exactly as
+the model does (tests/test_export.py) at a fraction of the per-forward cost.
 """
 
 from __future__ import annotations
@@ -15,17 +17,16 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
+import torch
 
-from immp_core.models.base import Planner
+from immp_core.export import world_frame_inputs
 from immp_core.planning import (
     Scene,
     SceneArrays,
     SceneError,
-    arrays_to_batch,
     concat_scene_arrays,
-    local_plans,
+    finite_plans,
     scene_arrays,
-    world_plans,
 )
 
 MAX_BATCH_SCENES = 256
@@ -33,7 +34,9 @@ MAX_BATCH_SCENES = 256
 Outcome = np.ndarray | Exception
 
 
-def plan_requests(model: Planner, requests: Sequence[Sequence[Scene]]) -> list[Outcome]:
+def plan_requests(
+    model: torch.jit.ScriptModule, requests: Sequence[Sequence[Scene]]
+) -> list[Outcome]:
     """Per request its (S, 12, 2) world-frame plans, or the SceneError that refused it."""
     outcomes: dict[int, Outcome] = {}
     prepared: list[tuple[int, SceneArrays]] = []
@@ -43,17 +46,16 @@ def plan_requests(model: Planner, requests: Sequence[Sequence[Scene]]) -> list[O
         except SceneError as error:
             outcomes[index] = error
     if prepared:
-        # One batch for every checked scene: the ego frames are per scene, so each scene
-        # is moved exactly as when it is planned alone.
-        batch, origin, heading = arrays_to_batch(concat_scene_arrays([a for _, a in prepared]))
-        local = local_plans(model, batch)
+        # One forward for every checked scene: each scene is moved into its own ego frame
+        # inside the trace, exactly as when it is planned alone.
+        with torch.inference_mode():
+            plans = model(*world_frame_inputs(concat_scene_arrays([a for _, a in prepared])))
+        plans_array = plans.numpy()
         start = 0
         for index, arrays in prepared:
             stop = start + len(arrays)
             try:
-                outcomes[index] = world_plans(
-                    local[start:stop], origin[start:stop], heading[start:stop]
-                )
+                outcomes[index] = finite_plans(plans_array[start:stop])
             except SceneError as error:
                 outcomes[index] = error
             start = stop
@@ -65,15 +67,28 @@ class PlanBatcher:
         self,
         max_batch_scenes: int = MAX_BATCH_SCENES,
         on_forward: Callable[[int], None] | None = None,
+        threads: int | None = None,
     ) -> None:
+        """`threads`: torch's intra-op threads of the forwards, set when the forward thread
+        starts (torch keeps one setting per process, so other threads may see it too);
+        None leaves torch's setting as it is."""
         self.max_batch_scenes = max_batch_scenes
         self.on_forward = on_forward  # told the scene count of every forward (/metrics)
         self.forwards = 0  # how many forwards ran (tests read it)
-        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="plan-forward")
+        self.threads = threads
+        self._worker = ThreadPoolExecutor(
+            max_workers=1, thread_name_prefix="plan-forward", initializer=self._start_forward_thread
+        )
         self._waiting: dict[str, list[tuple[Sequence[Scene], asyncio.Future[np.ndarray]]]] = {}
         self._drains: dict[str, asyncio.Task[None]] = {}
 
-    async def plan(self, model_id: str, model: Planner, scenes: Sequence[Scene]) -> np.ndarray:
+    def _start_forward_thread(self) -> None:
+        if self.threads is not None:
+            torch.set_num_threads(self.threads)
+
+    async def plan(
+        self, model_id: str, model: torch.jit.ScriptModule, scenes: Sequence[Scene]
+    ) -> np.ndarray:
         """The world-frame plans of `scenes`; raises the SceneError of a bad scene."""
         done: asyncio.Future[np.ndarray] = asyncio.get_running_loop().create_future()
         self._waiting.setdefault(model_id, []).append((scenes, done))
@@ -81,7 +96,7 @@ class PlanBatcher:
             self._drains[model_id] = asyncio.create_task(self._drain(model_id, model))
         return await done
 
-    async def _drain(self, model_id: str, model: Planner) -> None:
+    async def _drain(self, model_id: str, model: torch.jit.ScriptModule) -> None:
         loop = asyncio.get_running_loop()
         try:
             while waiting := self._waiting.pop(model_id, None):

@@ -1,4 +1,4 @@
-"""Serving merged models: an LRU cache of built planners by model id, and `/plan` itself.
+"""Serving merged models: an LRU cache of traced planners by model id, and `/plan` itself.
 
 A plan for a cached model and a fresh reference touches neither the database nor the
 blob store; the forward is batched with concurrent requests (service/plan_batcher.py).
@@ -10,10 +10,11 @@ import threading
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
 
+import torch
 from anyio import to_thread
 
 from immp_core.checkpoints import load_checkpoint
-from immp_core.models.base import Planner
+from immp_core.export import traced_planner
 from immp_core.planning import Scene
 from service.fresh_cache import FreshCache
 from service.model_names import resolve_model
@@ -29,29 +30,32 @@ MAX_CACHED_REFS = 1024
 
 
 class ModelCache:
-    """Built planners of the most recently used models (a model's weights never change)."""
+    """The most recently used models, each traced to TorchScript once (a model's weights
+    never change)."""
 
     def __init__(self, capacity: int = DEFAULT_CACHE_SIZE) -> None:
         self.capacity = capacity
-        self._models: OrderedDict[str, Planner] = OrderedDict()
+        self._models: OrderedDict[str, torch.jit.ScriptModule] = OrderedDict()
         self._lock = threading.Lock()
-        self.loads = 0  # how often a model was built from its blob (tests and metrics read it)
+        self.loads = (
+            0  # how often a model was built and traced from its blob (tests and metrics read it)
+        )
 
-    def cached(self, model_id: str) -> Planner | None:
+    def cached(self, model_id: str) -> torch.jit.ScriptModule | None:
         with self._lock:
             if model_id in self._models:
                 self._models.move_to_end(model_id)
                 return self._models[model_id]
         return None
 
-    def get(self, store: MetadataStore, blobs: BlobStore, model_id: str) -> Planner:
+    def get(self, store: MetadataStore, blobs: BlobStore, model_id: str) -> torch.jit.ScriptModule:
         cached = self.cached(model_id)
         if cached is not None:
             return cached
         # Built outside the lock: a slow load must not hold up plans of cached models.
         record = store.get_model(model_id)
         checkpoint = store.get_checkpoint(record.checkpoint_id)
-        model = load_checkpoint(blobs.get(checkpoint.blob_key)).build_model()
+        model = traced_planner(load_checkpoint(blobs.get(checkpoint.blob_key)).build_model())
         with self._lock:
             self.loads += 1
             self._models[model_id] = model
@@ -70,12 +74,13 @@ class PlanService:
         blobs: BlobStore,
         models: ModelCache,
         on_forward: Callable[[int], None] | None = None,
+        threads: int | None = None,
     ) -> None:
         self.store = store
         self.blobs = blobs
         self.models = models
         self.refs: FreshCache[str, str] = FreshCache(store, REF_TTL_SECONDS, MAX_CACHED_REFS)
-        self.batcher = PlanBatcher(on_forward=on_forward)
+        self.batcher = PlanBatcher(on_forward=on_forward, threads=threads)
 
     def _resolve(self, ref: str) -> str | None:
         return self.refs.load(ref, lambda: resolve_model(self.store, ref).id)

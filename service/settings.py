@@ -60,6 +60,10 @@ class Settings(BaseSettings):
     # The largest backbone a checkpoint's config may describe, checked before it is built.
     max_model_width: int = Field(default=ModelLimits.max_width, gt=0)
     max_model_depth: int = Field(default=ModelLimits.max_depth, gt=0)
+    # Intra-op torch threads of this process, set when /plan's forward thread starts (torch
+    # has one setting per process; merge jobs run in their own processes). One thread
+    # plans small batches fastest: measured in benchmarks/bench_plan.py.
+    plan_threads: int = Field(default=1, gt=0)
     mode: Mode = Mode.DEV
     # A running job's owner renews its lease every few seconds; a job whose lease ran out
     # (its server or worker died) is retaken by any replica.

@@ -269,11 +269,16 @@ class ServerProcess:
 
 @pytest.fixture
 def spawn_server(tmp_path: Path) -> Iterator[Callable[..., ServerProcess]]:
-    """Start `immp serve --data-dir DIR` on a free port; every child is stopped at teardown."""
+    """Start `immp serve --data-dir DIR [--workers N]` on a free port; every child is stopped
+    at teardown."""
     started: list[ServerProcess] = []
 
     def spawn(
-        data_dir: Path, *, wait: bool = True, env: dict[str, str] | None = None
+        data_dir: Path,
+        *,
+        wait: bool = True,
+        env: dict[str, str] | None = None,
+        workers: int = 1,
     ) -> ServerProcess:
         port = free_port()
         log_path = tmp_path / f"server-{port}.log"
@@ -286,6 +291,8 @@ def spawn_server(tmp_path: Path) -> Iterator[Callable[..., ServerProcess]]:
             str(port),
             "--data-dir",
             str(data_dir),
+            "--workers",
+            str(workers),
         ]
         with open(log_path, "wb") as log:
             process = subprocess.Popen(

@@ -5,7 +5,8 @@ still gets the plans it gets alone, and a bad scene fails only its own request. 
 same" is up to float32 rounding: BLAS picks its kernels by batch size (a single row is
 multiplied by another kernel than many), so plans may differ in the last bit of float32
 (~1e-7 m here); PLAN_ROUNDING_M is far below any real difference (millimetres).
-Tokens and model references are served from memory, but a token revoked or an alias
+Forwards run at the torch threads asked for (IMMP_PLAN_THREADS). Tokens and model
+references are served from memory, but a token revoked or an alias
 moved through this process is followed by the very next request.
 """
 
@@ -17,7 +18,9 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
+import torch
 
+from immp_core.export import traced_planner
 from immp_core.models.registry import build
 from immp_core.planning import Scene, SceneError, plan_world
 from service.demo import scene_at, thor_table
@@ -58,7 +61,8 @@ def test_one_forward_for_concurrent_requests_changes_no_plan(architecture, thor_
     batcher = PlanBatcher()
 
     async def concurrently() -> list[np.ndarray | BaseException]:
-        calls = [batcher.plan("mdl_x", model, request) for request in requests]
+        traced = traced_planner(model)
+        calls = [batcher.plan("mdl_x", traced, request) for request in requests]
         return await asyncio.gather(*calls, return_exceptions=True)
 
     try:
@@ -76,12 +80,13 @@ def test_one_forward_for_concurrent_requests_changes_no_plan(architecture, thor_
 
 def test_batches_hold_at_most_max_batch_scenes(thor_scenes) -> None:
     model = build("gametheoretic", CONFIGS["gametheoretic"])
+    traced = traced_planner(model)
     sizes: list[int] = []
     batcher = PlanBatcher(max_batch_scenes=4, on_forward=sizes.append)
 
     async def concurrently() -> list[np.ndarray]:
         return await asyncio.gather(
-            *(batcher.plan("mdl_x", model, [as_scene(s)]) for s in thor_scenes[:10])
+            *(batcher.plan("mdl_x", traced, [as_scene(s)]) for s in thor_scenes[:10])
         )
 
     try:
@@ -91,6 +96,24 @@ def test_batches_hold_at_most_max_batch_scenes(thor_scenes) -> None:
     assert batcher.forwards == 3 and sizes == [4, 4, 2]
     alone = np.concatenate([plan_world(model, [as_scene(s)]) for s in thor_scenes[:10]])
     np.testing.assert_allclose(np.concatenate(outcomes), alone, rtol=0, atol=PLAN_ROUNDING_M)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_forwards_run_at_the_threads_asked_for(threads, thor_scenes) -> None:
+    seen: list[int] = []
+
+    def planner(ego: torch.Tensor, _neighbors: torch.Tensor) -> torch.Tensor:
+        seen.append(torch.get_num_threads())
+        return torch.zeros(len(ego), 12, 2, dtype=torch.float64)
+
+    default = torch.get_num_threads()
+    batcher = PlanBatcher(threads=threads)
+    try:
+        asyncio.run(batcher.plan("mdl_x", planner, [as_scene(thor_scenes[0])]))  # type: ignore[arg-type]
+    finally:
+        batcher.close()
+        torch.set_num_threads(default)
+    assert seen == [threads]
 
 
 def test_concurrent_http_plans_equal_one_at_a_time(

@@ -1,5 +1,6 @@
-"""The server process: refuses an old schema, sweeps old crash leftovers at startup, health,
-metrics, OpenAPI, and a problem+json 500 without internals for an unexpected error."""
+"""The server process: refuses an old schema, sweeps old crash leftovers at startup, runs
+as several worker processes, health, metrics, OpenAPI, and a problem+json 500 without
+internals for an unexpected error."""
 
 from __future__ import annotations
 
@@ -47,26 +48,18 @@ def test_app_startup_refuses_an_empty_schema(tmp_path: Path) -> None:
         pass
 
 
+def contributor_token(state_dir: Path) -> str:
+    """A contributor token made as an operator makes one: `immp token create`."""
+    command = [sys.executable, "-m", "immp_core.cli", "token", "create", "--role", "contributor"]
+    command += ["--data-dir", str(state_dir)]
+    return subprocess.run(command, capture_output=True, text=True, check=True).stdout.strip()
+
+
 def test_restart_sweeps_orphan_blobs_and_temp_files_but_keeps_registered_ones(
     migrated, spawn_server, tiny_models, upload_parts
 ) -> None:
     settings = migrated
-    token = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "immp_core.cli",
-            "token",
-            "create",
-            "--role",
-            "contributor",
-            "--data-dir",
-            str(settings.state_dir),
-        ],
-        capture_output=True,
-        text=True,
-        check=True,
-    ).stdout.strip()
+    token = contributor_token(settings.state_dir)
     server = spawn_server(settings.state_dir)
     r = httpx.post(
         f"{server.url}/checkpoints",
@@ -105,6 +98,34 @@ def test_restart_sweeps_orphan_blobs_and_temp_files_but_keeps_registered_ones(
     )
     assert sha256_hex(download.content) == kept
     assert "orphan blob" in server.log()
+
+
+def test_workers_are_replicas_of_the_state_dir_given(
+    migrated, spawn_server, tiny_models, upload_parts
+) -> None:
+    settings = migrated
+    token = contributor_token(settings.state_dir)
+    server = spawn_server(settings.state_dir, workers=2)
+    children = [
+        child
+        for task in Path(f"/proc/{server.process.pid}/task").iterdir()
+        for child in (task / "children").read_text().split()
+    ]
+    # uvicorn's supervisor spawns the workers (multiprocessing's resource tracker is another
+    # child).
+    workers = [c for c in children if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes()]
+    assert len(workers) == 2
+    headers = {"Authorization": f"Bearer {token}"}
+    r = httpx.post(
+        f"{server.url}/checkpoints", headers=headers, **upload_parts(tiny_models.theta0), timeout=60
+    )
+    assert r.status_code == 201, r.text
+    # A fresh connection each time, so both workers answer some of them; every one of them
+    # reads the same database.
+    for _ in range(12):
+        listed = httpx.get(f"{server.url}/checkpoints", headers=headers, timeout=30)
+        assert listed.status_code == 200
+        assert [item["id"] for item in listed.json()["items"]] == [r.json()["id"]]
 
 
 def test_health_metrics_and_openapi(service_env) -> None:

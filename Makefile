@@ -2,7 +2,8 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 # OpenMP threads sleep while they wait: spinning ones lose their core on a shared machine
-# (README, "Benchmarks"); the immp command and tests/conftest.py set the same.
+# (immp_core/openmp.py, benchmarks/bench_waits.py); the immp command and tests/conftest.py
+# set the same.
 export OMP_WAIT_POLICY ?= PASSIVE
 
 .PHONY: setup run test lint bench clean

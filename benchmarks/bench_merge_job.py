@@ -23,9 +23,11 @@ from __future__ import annotations
 
 import os
 
-# As `immp serve` and its workers run (immp_core/cli.py), so the in-process baseline waits
-# as the job does (spinning OpenMP waits cost 8-15x under load); set before torch loads.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+from immp_core.openmp import default_waits
+
+# As `immp serve` runs (immp_core/cli.py), so the in-process baseline waits as the server
+# does; set before torch is imported.
+os.environ.update(default_waits(os.environ))
 
 import argparse
 import cProfile

@@ -11,7 +11,7 @@ package's client. The baselines are the same scenes planned in this process at i
 best: the eager model (`plan_world`) and its TorchScript trace (what the server runs),
 each at 1 thread and at torch's default, one scene per call (the 1-client baseline: the
 lowest p50) and 32 scenes per call (the 32-client baseline: the highest throughput).
-Both sides run with OMP_WAIT_POLICY=PASSIVE, as every `immp` verb does. Printed: p50 /
+Both sides wait as every `immp` verb does (immp_core/openmp.py). Printed: p50 /
 p99 latency and throughput of each, the CPU time per request of the server (all its
 processes) and of this process and, with one worker, the mean scenes per server forward
 (its /metrics) for the HTTP rows, and the two target ratios per worker count, all from
@@ -24,9 +24,11 @@ from __future__ import annotations
 
 import os
 
+from immp_core.openmp import default_waits, describe_waits
+
 # As `immp serve` runs (immp_core/cli.py), so the in-process baseline waits as the server
 # does; set before torch is imported.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+os.environ.update(default_waits(os.environ))
 
 import argparse
 import http.client
@@ -195,7 +197,7 @@ def main() -> None:
             f"torch threads {torch.get_num_threads()} here (the server plans at "
             f"IMMP_PLAN_THREADS, default {Settings.model_fields['plan_threads'].default}), "
             f"{args.requests} requests of 1 scene each, "
-            f"OMP_WAIT_POLICY={os.environ['OMP_WAIT_POLICY']}, "
+            f"OpenMP waits {describe_waits()}, "
             f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs, "
             f"server HTTP parser {server_http_stack()}"
         )

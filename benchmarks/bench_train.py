@@ -31,9 +31,15 @@ Usage: python benchmarks/bench_train.py [--arch NAME] [--threads 2] [--device cu
 
 from __future__ import annotations
 
+import os
+
+from immp_core.openmp import default_waits
+
+# As `immp pretrain` trains (immp_core/cli.py): OpenMP waits set before torch is imported.
+os.environ.update(default_waits(os.environ))
+
 import argparse
 import multiprocessing
-import os
 import resource
 import sys
 import time
@@ -56,6 +62,7 @@ from immp_core.errors import ImmpError
 from immp_core.models import layers
 from immp_core.models.base import Planner
 from immp_core.models.registry import architectures
+from immp_core.openmp import describe_waits
 from immp_core.pretrain import initial_checkpoint
 
 REFERENCE_AGENTS = 150
@@ -351,8 +358,7 @@ def main() -> None:
         f"{args.batch_size}, {args.steps} timed steps after {args.warmup}, a process per "
         f"side; neighbour axis: ours {min(widths)}-{max(widths)} (real {real:.1f} per "
         f"sample), reference {REFERENCE_AGENTS}; float32 matrix-product peak {peak:.0f} "
-        f"GFLOP/s; OMP_WAIT_POLICY="
-        f"{os.environ.get('OMP_WAIT_POLICY', 'unset (spinning waits)')}"
+        f"GFLOP/s; OpenMP waits {describe_waits()}"
     )
     samples = len(load_split(args.domain, "train"))
     for arch in args.arch or architectures():

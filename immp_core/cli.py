@@ -9,11 +9,10 @@ from collections.abc import Sequence
 from importlib import import_module
 from importlib.metadata import entry_points
 
-# OpenMP threads that spin while they wait for each other lose their core mid-spin on a
-# machine other jobs share: a 2-thread training step ran 4.5x slower spinning than
-# sleeping there (README, "Benchmarks"). So `immp` sleeps unless told otherwise
-# (OMP_WAIT_POLICY=ACTIVE); OpenMP reads it once, so it is set before torch is imported.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+from immp_core.openmp import default_waits
+
+# Before anything imports torch: OpenMP reads how its threads wait once (immp_core/openmp.py).
+os.environ.update(default_waits(os.environ))
 
 from immp_core.errors import ImmpError
 

@@ -4,8 +4,8 @@ torch's CPU build runs its intra-op threads on libgomp. Between two parallel reg
 thread spins or sleeps. Spinning pays off on a machine with idle cores and loses the core
 to other jobs on a shared one; sleeping at once (`OMP_WAIT_POLICY=PASSIVE`) pays a wake-up
 at every region but never takes a core from anyone. The `immp` command sleeps: on this
-project's 2 cores a training step ran 1.2-1.3x faster spinning when the machine was quiet
-and 1.2-1.5x slower with two busy processes beside it (`benchmarks/bench_waits.py`,
+project's 2 cores a training step ran 1.2-1.4x faster spinning when the machine was quiet
+and up to 1.5x slower with two busy processes beside it (`benchmarks/bench_waits.py`,
 README "Benchmarks"). A user's own OMP_WAIT_POLICY or GOMP_SPINCOUNT (say
 `GOMP_SPINCOUNT=10000` on a dedicated machine) wins.
 """

@@ -37,9 +37,8 @@ class ModelCache:
         self.capacity = capacity
         self._models: OrderedDict[str, torch.jit.ScriptModule] = OrderedDict()
         self._lock = threading.Lock()
-        self.loads = (
-            0  # how often a model was built and traced from its blob (tests and metrics read it)
-        )
+        # How often a model was built and traced from its blob (tests and metrics read it).
+        self.loads = 0
 
     def cached(self, model_id: str) -> torch.jit.ScriptModule | None:
         with self._lock:

@@ -15,6 +15,7 @@ from service.docs import install_offline_docs
 from service.jobs.executor import executor_for_settings
 from service.metrics import MetricsMiddleware, RequestMetrics
 from service.openapi import document_problems, install_problem_schema
+from service.plan_fast_path import PlanFastPath
 from service.planning import ModelCache, PlanService
 from service.problems import install_problem_handlers
 from service.routes import (
@@ -85,7 +86,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.known_tokens = known_tokens(metadata_store)
     # Added last is outermost: metrics also count the 413s of the body limit, and a body
-    # is limited (and its token checked) before any of it is read.
+    # is limited (and its token checked) before any of it is read, also on /plan's fast path.
+    app.add_middleware(PlanFastPath, service=app.state.plan_service)
     app.add_middleware(
         BodyLimitMiddleware,
         max_form_bytes=settings.max_upload_bytes + FORM_OVERHEAD_BYTES,

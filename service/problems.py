@@ -64,12 +64,28 @@ def problem(
     return JSONResponse(body, status_code=status, headers=headers, media_type=PROBLEM_MEDIA_TYPE)
 
 
-def _on_domain_error(request: Request, exc: Exception) -> JSONResponse:
-    assert isinstance(exc, ImmpError)
+def domain_problem(exc: ImmpError, instance: str) -> JSONResponse:
+    """The problem response of a domain error raised while answering `instance`."""
     # Errors about one field of the request (or of an uploaded file) name it.
     field = getattr(exc, "field", None)
     extra = {} if field is None else {"field": field}
-    return problem(status_for(exc.code), exc.code, exc.message, instance=request.url.path, **extra)
+    return problem(status_for(exc.code), exc.code, exc.message, instance=instance, **extra)
+
+
+def unexpected_problem(method: str, path: str, exc: Exception) -> JSONResponse:
+    """A bare 500 for an error nobody expected; the error itself goes to the log only."""
+    log.error("unhandled error on %s %s", method, path, exc_info=exc)
+    return problem(
+        500,
+        "internal_error",
+        "the server failed to answer this request; the error has been logged",
+        instance=path,
+    )
+
+
+def _on_domain_error(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, ImmpError)
+    return domain_problem(exc, request.url.path)
 
 
 def _on_validation_error(request: Request, exc: Exception) -> JSONResponse:
@@ -107,13 +123,7 @@ def _on_http_error(request: Request, exc: Exception) -> JSONResponse:
 
 
 def _on_unexpected(request: Request, exc: Exception) -> JSONResponse:
-    log.error("unhandled error on %s %s", request.method, request.url.path, exc_info=exc)
-    return problem(
-        500,
-        "internal_error",
-        "the server failed to answer this request; the error has been logged",
-        instance=request.url.path,
-    )
+    return unexpected_problem(request.method, request.url.path, exc)
 
 
 def install_problem_handlers(app: FastAPI) -> None:

@@ -1,28 +1,22 @@
 """`POST /plan`: world-frame histories in, world-frame 12-step plans out.
 
-The hot path of a robot that plans several times a second. A well-formed request with
-its token already checked (auth_gate.py) is parsed and validated in one pass of
-pydantic-core over the raw body and answered without FastAPI's per-request dependency
-solving (`PlanRoute`); any other request goes through FastAPI's own handler, so every
-refusal (422 with its field path, 401, ...) is exactly the one the declared route gives.
+The declared route: its schema is the docs, and it gives every refusal (422 with its
+field path, 401, 404, ...). A well-formed request is answered before the framework's
+layers by service/plan_fast_path.py, with the same models and the same `answer`.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Coroutine
-from typing import Annotated, Any
+from typing import Annotated
 
-from fastapi import APIRouter, Depends, Request, Response
-from fastapi.routing import APIRoute
-from pydantic import BaseModel, ConfigDict, Field, StrictFloat, ValidationError
+from fastapi import APIRouter, Depends, Request
+from pydantic import BaseModel, ConfigDict, Field, StrictFloat
 
 from immp_core import MAX_COORDINATE, OBS_STEPS
 from immp_core.planning import Scene
 from service import planning
-from service.auth_gate import TOKEN_STATE_KEY
 from service.deps import UserToken
 from service.openapi import problems
-from service.stores.records import TokenRecord
 
 MAX_SCENES = 256
 MAX_NEIGHBORS = 64
@@ -84,29 +78,7 @@ async def answer(body: PlanIn, service: planning.PlanService) -> PlanOut:
     return PlanOut(model_id=model_id, plans=plans)
 
 
-class PlanRoute(APIRoute):
-    """The declared route (docs, refusals) with a direct path for well-formed requests."""
-
-    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
-        declared = super().get_route_handler()
-
-        async def handler(request: Request) -> Response:
-            raw = await request.body()  # kept on the request: `declared` reads it again
-            checked = request.scope.get("state", {}).get(TOKEN_STATE_KEY)
-            is_json = request.headers.get("content-type", "").startswith("application/json")
-            if not (is_json and isinstance(checked, TokenRecord)):
-                return await declared(request)
-            try:
-                body = PlanIn.model_validate_json(raw)
-            except ValidationError:
-                return await declared(request)
-            out = await answer(body, request.app.state.plan_service)
-            return Response(out.model_dump_json(), media_type="application/json")
-
-        return handler
-
-
-router = APIRouter(tags=["plan"], route_class=PlanRoute)
+router = APIRouter(tags=["plan"])
 
 
 @router.post("/plan", responses=problems(404))

@@ -1,9 +1,9 @@
 """`/plan`'s direct path answers every body exactly as FastAPI's declared route does.
 
-A request sent as `application/json` takes the direct path (service/routes/plan.py); the
-same body sent as `application/vnd.immp+json`, which FastAPI also reads as JSON, takes the
-declared route's own handler. Both must give the same status and the same JSON, valid or
-not, through a real server.
+A request sent as `application/json` takes the direct path (service/plan_fast_path.py);
+the same body sent as `application/vnd.immp+json`, which FastAPI also reads as JSON, takes
+the declared route's own handler. Both must give the same status and the same JSON, valid
+or not, through a real server; a well-formed request never reaches the declared route.
 """
 
 from __future__ import annotations
@@ -12,6 +12,8 @@ import json
 from typing import Any
 
 import pytest
+
+from service.routes import plan as plan_routes
 
 DIRECT = "application/json"
 DECLARED = "application/vnd.immp+json"
@@ -83,3 +85,30 @@ def test_direct_and_declared_paths_answer_alike(
     assert statuses["real scenes"] == 200
     assert statuses["an unknown model"] == 404
     assert {statuses["a scene without its current point"], statuses["NaN literal"]} == {422}
+
+
+def test_a_well_formed_plan_never_reaches_the_declared_route(
+    service_env, tiny_models, register_model, thor_scenes, monkeypatch
+) -> None:
+    env = service_env
+    model_id = register_model(env, tiny_models, seed=6)
+    reached = []
+    declared_answer = plan_routes.answer
+
+    async def counted(body, service):
+        reached.append(body.model_id)
+        return await declared_answer(body, service)
+
+    # The declared route's endpoint looks `answer` up in its module; the direct path has
+    # its own reference, so only the declared route is counted.
+    monkeypatch.setattr(plan_routes, "answer", counted)
+    bodies = _bodies(model_id, thor_scenes)
+    for case in ("real scenes", "a scene without its current point", "an unknown model"):
+        headers = {**env.auth(), "Content-Type": DIRECT}
+        env.http.post("/plan", headers=headers, content=bodies[case])
+    assert reached == []  # planned, refused or not found, all on the direct path
+    headers = {**env.auth(), "Content-Type": DECLARED}
+    assert env.http.post("/plan", headers=headers, content=bodies["real scenes"]).status_code == 200
+    assert reached == [model_id]
+    metrics = env.http.get("/metrics").text
+    assert 'immp_http_requests_total{method="POST",route="/plan",status="200"} 2.0' in metrics

@@ -47,14 +47,15 @@ import torch
 from served import Server, running_server
 
 from immp_core.checkpoints import Checkpoint, CheckpointMeta, checkpoint_to_bytes, read_header
-from immp_core.export import traced_planner, world_frame_inputs
-from immp_core.planning import Scene, plan_world, scene_arrays
+from immp_core.export import traced_planner
+from immp_core.planning import Scene, plan_world
 from immp_core.pretrain import initial_checkpoint
 from service import schema
 from service.auth import create_token
 from service.checkpoints import register_checkpoint
 from service.client import ZooClient, checkpoint_metadata
 from service.demo import scene_at, thor_table
+from service.plan_batcher import plan_requests
 from service.settings import Settings
 from service.stores.blobs import blob_store_for_url
 from service.stores.metadata import metadata_store_for_url
@@ -302,8 +303,7 @@ def measure_in_process(
         plan_world(model, batch)
 
     def in_trace(batch: list[Scene]) -> None:
-        with torch.inference_mode():
-            traced(*world_frame_inputs(scene_arrays(batch)))
+        plan_requests(traced, [batch])  # the server's forward, without the server
 
     singles: dict[str, float] = {}
     batched: dict[str, float] = {}

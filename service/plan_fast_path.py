@@ -15,16 +15,16 @@ from __future__ import annotations
 
 from fastapi.routing import APIRoute
 from pydantic import ValidationError
+from starlette.datastructures import Headers
+from starlette.responses import Response
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from immp_core.errors import ImmpError
 from service.auth_gate import TOKEN_STATE_KEY
 from service.planning import PlanService
 from service.problems import domain_problem, unexpected_problem
-from service.routes.plan import PlanIn, answer, router
+from service.routes.plan import PLAN_PATH, PlanIn, answer, router
 from service.stores.records import TokenRecord
-
-PLAN_PATH = "/plan"
 
 
 def _replay(body: bytes) -> Receive:
@@ -50,13 +50,6 @@ def _raising(error: Exception) -> Receive:
     return receive
 
 
-def _is_json(scope: Scope) -> bool:
-    for name, value in scope["headers"]:
-        if name == b"content-type":
-            return bool(value.lower().startswith(b"application/json"))
-    return False
-
-
 class PlanFastPath:
     def __init__(self, app: ASGIApp, service: PlanService) -> None:
         self.app = app
@@ -75,7 +68,7 @@ class PlanFastPath:
             and scope["method"] == "POST"
             and scope["path"] == PLAN_PATH
             and isinstance(token, TokenRecord)
-            and _is_json(scope)
+            and Headers(scope=scope).get("content-type", "").startswith("application/json")
         ):
             await self.app(scope, receive, send)
             return
@@ -106,15 +99,4 @@ class PlanFastPath:
         except Exception as error:
             await unexpected_problem("POST", PLAN_PATH, error)(scope, receive, send)
             return
-        payload = out.model_dump_json().encode()
-        await send(
-            {
-                "type": "http.response.start",
-                "status": 200,
-                "headers": [
-                    (b"content-type", b"application/json"),
-                    (b"content-length", str(len(payload)).encode()),
-                ],
-            }
-        )
-        await send({"type": "http.response.body", "body": payload})
+        await Response(out.model_dump_json(), media_type="application/json")(scope, receive, send)

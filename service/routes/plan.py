@@ -18,6 +18,7 @@ from service import planning
 from service.deps import UserToken
 from service.openapi import problems
 
+PLAN_PATH = "/plan"
 MAX_SCENES = 256
 MAX_NEIGHBORS = 64
 MAX_MODEL_REF = 128
@@ -81,7 +82,7 @@ async def answer(body: PlanIn, service: planning.PlanService) -> PlanOut:
 router = APIRouter(tags=["plan"])
 
 
-@router.post("/plan", responses=problems(404))
+@router.post(PLAN_PATH, responses=problems(404))
 async def plan(body: PlanIn, service: PlanServiceDep, _token: UserToken) -> PlanOut:
     """Plan for every scene with a merged model (cached after its first use)."""
     return await answer(body, service)

@@ -17,7 +17,7 @@ from immp_core.models.registry import architecture_class, architectures, build
 from service.errors import NotFoundError
 from service.jobs.submit import job_defaults
 
-JSON_TYPES = {"int": "integer", "float": "number", "str": "string"}
+JSON_TYPES = {"int": "integer", "float": "number", "str": "string", "bool": "boolean"}
 
 
 def _summary(cls: type) -> str:

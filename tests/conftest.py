@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -37,3 +38,19 @@ def tiny_premerge() -> Callable[[str, Path, int], None]:
         )
 
     return premerge
+
+
+@pytest.fixture(scope="session")
+def small_thor_splits() -> tuple[Any, Any]:
+    """128 THÖR train and 64 val windows, drawn once: enough for a fine-tune to gain on val."""
+    # Imported here: torch must not load before OMP_WAIT_POLICY is set above.
+    import numpy as np
+
+    from immp_core.data.domains import load_split
+
+    generator = np.random.default_rng(0)
+    train, val = load_split("thor", "train"), load_split("thor", "val")
+    return (
+        train.subset(np.sort(generator.choice(len(train), 128, replace=False))),
+        val.subset(np.sort(generator.choice(len(val), 64, replace=False))),
+    )

@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 import torch
 
 from immp_core.checkpoints import Checkpoint, CheckpointMeta
-from immp_core.data.domains import load_split
 from immp_core.data.samples import SampleSet
 from immp_core.evaluate import evaluate
 from immp_core.merge import finetune as finetune_module
@@ -22,14 +20,9 @@ CONFIG = {"hidden": 8}
 RATES = (1e-3, 3e-2)
 
 
-@pytest.fixture(scope="module")
-def splits() -> tuple[SampleSet, SampleSet]:
-    generator = np.random.default_rng(0)
-    train, val = load_split("thor", "train"), load_split("thor", "val")
-    return (
-        train.subset(np.sort(generator.choice(len(train), 128, replace=False))),
-        val.subset(np.sort(generator.choice(len(val), 64, replace=False))),
-    )
+@pytest.fixture
+def splits(small_thor_splits) -> tuple[SampleSet, SampleSet]:
+    return small_thor_splits
 
 
 def tuned(splits, rates, monkeypatch) -> tuple[float, float, list[dict]]:
@@ -38,7 +31,9 @@ def tuned(splits, rates, monkeypatch) -> tuple[float, float, list[dict]]:
     monkeypatch.setattr(finetune_module, "FINETUNE_LRS", rates)
     monkeypatch.setattr(significance, "SIGNIFICANT_STANDARD_ERRORS", 0.0)
     model = initial_checkpoint("dipp", CONFIG, seed=0).build_model()
-    choice = finetune_choosing_rate(model, *splits, epochs=3, lr=None, patience=3, batch_size=32)
+    choice = finetune_choosing_rate(
+        model, *splits, epochs=3, lr=None, patience=3, refit=False, batch_size=32
+    )
     assert choice.kept
     return evaluate(model, splits[1])["ade"], choice.rate, choice.history
 
@@ -62,7 +57,9 @@ def test_every_rate_runs_from_the_same_start_and_the_best_on_val_is_kept(splits,
 
 def test_a_given_rate_is_the_only_one_tried(splits):
     model = initial_checkpoint("dipp", CONFIG, seed=0).build_model()
-    choice = finetune_choosing_rate(model, *splits, epochs=2, lr=5e-4, patience=2, batch_size=32)
+    choice = finetune_choosing_rate(
+        model, *splits, epochs=2, lr=5e-4, patience=2, refit=False, batch_size=32
+    )
     assert choice.rate == 5e-4 and {entry["start_lr"] for entry in choice.history} == {5e-4}
 
 
@@ -101,14 +98,23 @@ def test_immp_jobs_choose_the_finetune_rate_unless_told(splits):
     assert told.lineage["selected"]["finetune_lr"] == 2e-3
 
 
-def test_progress_counts_every_rate(splits):
+@pytest.mark.parametrize("refit", [False, True])
+def test_progress_counts_every_rate_and_the_refit(splits, monkeypatch, refit):
+    monkeypatch.setattr(significance, "SIGNIFICANT_STANDARD_ERRORS", 0.0)
     progress = Progress(None, None)
-    progress.plan(len(FINETUNE_LRS) * 2 * 4)  # 128 samples in batches of 32: 4 steps
+    # 128 train samples in batches of 32: 4 steps a run's epoch; 192 with val: 6 a refit's.
+    progress.plan(2 * (len(FINETUNE_LRS) * 4 + 6))
+    advanced: list[int] = []
+    counted = progress.advance
+    monkeypatch.setattr(progress, "advance", lambda *a, **k: (advanced.append(1), counted(*a, **k)))
     model = initial_checkpoint("dipp", CONFIG, seed=0).build_model()
-    finetune_choosing_rate(
-        model, *splits, epochs=2, lr=None, patience=1, batch_size=32, progress=progress
+    choice = finetune_choosing_rate(
+        model, *splits, epochs=2, lr=None, patience=1, refit=refit, batch_size=32, progress=progress
     )
     assert progress.done == progress.total
+    ran = sum(1 for entry in choice.history if entry["epoch"] > 0 and entry["phase"] == "finetune")
+    assert len(advanced) == 4 * ran + 6 * choice.refit_epochs
+    assert (choice.refit_epochs > 0) is (refit and choice.kept)
 
 
 @pytest.mark.parametrize(("threshold", "kept"), [(0.0, True), (1e9, False)])
@@ -118,7 +124,9 @@ def test_the_best_fine_tune_is_kept_only_when_its_val_gain_is_significant(
     monkeypatch.setattr(significance, "SIGNIFICANT_STANDARD_ERRORS", threshold)
     model = initial_checkpoint("dipp", CONFIG, seed=0).build_model()
     start = {k: v.clone() for k, v in model.state_dict().items()}
-    choice = finetune_choosing_rate(model, *splits, epochs=3, lr=1e-3, patience=3, batch_size=32)
+    choice = finetune_choosing_rate(
+        model, *splits, epochs=3, lr=1e-3, patience=3, refit=False, batch_size=32
+    )
     assert choice.kept is kept and choice.val_gain > 0  # it did gain on val
     best = min(entry["val_ade"] for entry in choice.history)
     now = evaluate(model, splits[1])["ade"]

@@ -43,6 +43,8 @@ class Budget:
     # None: each rate of `merge.finetune.FINETUNE_LRS` from the same start, the best on
     # target val kept, for IMMP + Finetune and Domain Adaptation alike.
     finetune_lr: float | None = None
+    # A kept fine-tune runs again on target train + val at val's choices (merge/finetune.py).
+    finetune_refit: bool = True
     patience: int = 6
     batch_size: int = 128
     pool: str = "all_metrics_epochs"  # which checkpoints of the pool the merges use
@@ -63,6 +65,7 @@ class Budget:
                 patience=self.patience,
                 finetune_epochs=self.finetune_epochs,
                 finetune_lr=self.finetune_lr,
+                finetune_refit=self.finetune_refit,
             )
         return params
 

@@ -178,6 +178,7 @@ def finetuned_on_target(
         epochs=budget.finetune_epochs,
         lr=budget.finetune_lr,
         patience=budget.patience,
+        refit=budget.finetune_refit,
         batch_size=budget.batch_size,
         seed=seed,
         device=device,

@@ -7,6 +7,12 @@ first epoch and never recovered (so IMMP + Finetune kept the merge), while 1e-4 
 `FINETUNE_LRS` from the same start and takes the best state on target val, and keeps it
 only where its val gain is larger than val's noise (`significance`): val-chosen
 fine-tunes that won on val by a little lost on the later test windows in several runs.
+
+A kept fine-tune is then refit (`refit_on_train_and_val`, on by default): the same rate
+and learning-rate schedule, for the number of epochs val chose, from the same start, on
+train and val together. Val holds the windows recorded closest to the ones the planner will meet
+next, and a held-out split is too dear to leave unused once it has made its choices
+(README, "The fine-tune's refit").
 """
 
 from __future__ import annotations
@@ -18,7 +24,7 @@ import numpy as np
 import torch
 
 from immp_core.data.batch import iterate_batches
-from immp_core.data.samples import SampleSet
+from immp_core.data.samples import SampleSet, concat
 from immp_core.merge.context import Progress
 from immp_core.merge.significance import significant_gain
 from immp_core.merge.validation import mean_plan_ade, plan_errors
@@ -29,6 +35,59 @@ PLATEAU_PATIENCE = 2
 PLATEAU_FACTOR = 0.5
 # The rates tried from the same start when none is given, largest first.
 FINETUNE_LRS = (1e-3, 3e-4, 1e-4)
+
+
+def _train_epoch(
+    model: Planner,
+    optimizer: torch.optim.Optimizer,
+    samples: SampleSet,
+    *,
+    epoch: int,
+    batch_size: int,
+    max_neighbors: int | None,
+    seed: int,
+    device: torch.device | str,
+    progress: Progress | None,
+    forecasts: np.ndarray | None,
+) -> float:
+    """One shuffled pass of Adam over `samples` on the last stage's loss; its mean loss."""
+    stage = model.stages[-1]
+    model.train()
+    total = torch.zeros((), device=device)
+    count = 0
+    # Distinct from the merge phase's batch orders, still fixed by the seed.
+    generator = np.random.default_rng([seed, epoch, 1])
+    for batch in iterate_batches(
+        samples,
+        batch_size,
+        shuffle=True,
+        generator=generator,
+        max_neighbors=max_neighbors,
+        neighbor_forecast=forecasts,
+    ):
+        if progress is not None:
+            progress.check()
+        batch = batch.to(device)
+        optimizer.zero_grad(set_to_none=True)
+        loss = model.loss(batch, stage)
+        loss.backward()
+        optimizer.step()
+        total += loss.detach() * len(batch)
+        count += len(batch)
+        if progress is not None:
+            progress.advance(loss.detach())
+    return float(total) / max(count, 1)
+
+
+def _last_stage_optimizer(
+    model: Planner, lr: float, device: torch.device | str
+) -> torch.optim.Adam:
+    """Adam over the last stage's parameters; every other parameter frozen."""
+    model.to(device)
+    trained = set(model.stage_parameters(model.stages[-1]))
+    for name, parameter in model.named_parameters():
+        parameter.requires_grad_(name in trained)
+    return torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=lr)
 
 
 def finetune(
@@ -55,12 +114,7 @@ def finetune(
     (train, val) if already computed (`frozen_split_forecasts`); `start_val_ade`: the
     given model's val plan ADE if already measured.
     """
-    stage = model.stages[-1]
-    model.to(device)
-    trained = set(model.stage_parameters(stage))
-    for name, parameter in model.named_parameters():
-        parameter.requires_grad_(name in trained)
-    optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=lr)
+    optimizer = _last_stage_optimizer(model, lr, device)
     scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
         optimizer, factor=PLATEAU_FACTOR, patience=PLATEAU_PATIENCE
     )
@@ -87,37 +141,25 @@ def finetune(
     ]
     stale = 0
     for epoch in range(1, epochs + 1):
-        model.train()
-        total = torch.zeros((), device=device)
-        count = 0
-        # Distinct from the merge phase's batch orders, still fixed by the seed.
-        generator = np.random.default_rng([seed, epoch, 1])
-        for batch in iterate_batches(
+        train_loss = _train_epoch(
+            model,
+            optimizer,
             train,
-            batch_size,
-            shuffle=True,
-            generator=generator,
+            epoch=epoch,
+            batch_size=batch_size,
             max_neighbors=max_neighbors,
-            neighbor_forecast=train_forecasts,
-        ):
-            if progress is not None:
-                progress.check()
-            batch = batch.to(device)
-            optimizer.zero_grad(set_to_none=True)
-            loss = model.loss(batch, stage)
-            loss.backward()
-            optimizer.step()
-            total += loss.detach() * len(batch)
-            count += len(batch)
-            if progress is not None:
-                progress.advance(loss.detach())
+            seed=seed,
+            device=device,
+            progress=progress,
+            forecasts=train_forecasts,
+        )
         current = val_ade()
         scheduler.step(current)
         history.append(
             {
                 "phase": "finetune",
                 "epoch": epoch,
-                "train_loss": float(total) / max(count, 1),
+                "train_loss": train_loss,
                 "val_ade": current,
                 "lr": optimizer.param_groups[0]["lr"],
             }
@@ -133,6 +175,76 @@ def finetune(
     for parameter in model.parameters():
         parameter.requires_grad_(True)
     return history
+
+
+def refit_on_train_and_val(
+    model: Planner,
+    train: SampleSet,
+    val: SampleSet,
+    *,
+    schedule: list[float],
+    batch_size: int = 128,
+    max_neighbors: int | None = None,
+    seed: int = 0,
+    device: torch.device | str = "cpu",
+    progress: Progress | None = None,
+) -> list[dict[str, Any]]:
+    """Train `model`'s last stage in place on `train` and `val` together, epoch e at the
+    learning rate `schedule[e - 1]`, and keep the last state; return per-epoch history.
+
+    Nothing is held out, so nothing can stop it early: `schedule` is a fine-tune's
+    chosen run replayed, as many epochs as val chose and each at the rate that run had
+    reached by then (`refit_schedule`).
+    """
+    samples = concat([train, val])
+    optimizer = _last_stage_optimizer(model, schedule[0], device)
+    forecasts = model.frozen_forecasts(
+        samples, model.stages[-1], batch_size=batch_size, max_neighbors=max_neighbors, device=device
+    )
+    history: list[dict[str, Any]] = []
+    for epoch, lr in enumerate(schedule, start=1):
+        for group in optimizer.param_groups:
+            group["lr"] = lr
+        train_loss = _train_epoch(
+            model,
+            optimizer,
+            samples,
+            epoch=epoch,
+            batch_size=batch_size,
+            max_neighbors=max_neighbors,
+            seed=seed,
+            device=device,
+            progress=progress,
+            forecasts=forecasts,
+        )
+        history.append(
+            {
+                "phase": "refit",
+                "epoch": epoch,
+                "train_loss": train_loss,
+                "lr": lr,
+                "samples": len(samples),
+            }
+        )
+    model.eval()
+    for parameter in model.parameters():
+        parameter.requires_grad_(True)
+    return history
+
+
+def refit_schedule(run: list[dict[str, Any]]) -> list[float]:
+    """The learning rate of each epoch of `finetune`'s `run` up to its best val ADE (the
+    first, as `finetune` keeps it): epoch 1 at the run's rate, epoch e at the rate the
+    plateau schedule had set after epoch e - 1. Empty where the start was best."""
+    best = min(run, key=lambda entry: entry["val_ade"])["epoch"]
+    by_epoch = {entry["epoch"]: entry["lr"] for entry in run}
+    return [by_epoch[epoch] for epoch in range(best)]
+
+
+def finetune_units(train: int, val: int, *, epochs: int, rates: int, batch_size: int) -> int:
+    """Progress units (batches) of `finetune_choosing_rate` at most: every rate's run on
+    train, then a refit on train and val as long as the longest run."""
+    return epochs * (rates * -(-train // batch_size) + -(-(train + val) // batch_size))
 
 
 def frozen_split_forecasts(
@@ -166,6 +278,7 @@ class FinetuneChoice:
     kept: bool
     val_gain: float  # the best run's val plan ADE gain over the start, metres
     val_gain_standard_error: float  # agent-clustered
+    refit_epochs: int  # epochs of the refit on train and val; 0: none ran
 
 
 def finetune_choosing_rate(
@@ -176,6 +289,7 @@ def finetune_choosing_rate(
     epochs: int,
     lr: float | None,
     patience: int,
+    refit: bool,
     batch_size: int = 128,
     max_neighbors: int | None = None,
     seed: int = 0,
@@ -185,9 +299,11 @@ def finetune_choosing_rate(
     """`finetune` at `lr`, or (None) at each of `FINETUNE_LRS` from the same start; the
     state with the best val plan ADE is kept only where its gain over the start is
     significant (`significant_gain`: at least its agent-clustered standard error),
-    else `model` is left at its start.
+    else `model` is left at its start. With `refit`, a kept fine-tune is then run again
+    from the start on train and val together (`refit_on_train_and_val`, `refit_schedule`)
+    and `model` ends at that state.
 
-    Every run has `epochs` of progress units; a run stopped early counts its rest as done.
+    Progress counts `finetune_units`; work that does not run is counted as done.
     """
     rates = FINETUNE_LRS if lr is None else (lr,)
     start = {k: v.detach().clone() for k, v in model.state_dict().items()}
@@ -212,7 +328,7 @@ def finetune_choosing_rate(
     steps = -(-len(train) // batch_size)
     first_unit = 0 if progress is None else progress.done
     history: list[dict[str, Any]] = []
-    best: tuple[float, float, dict[str, torch.Tensor]] | None = None
+    best: tuple[float, float, dict[str, torch.Tensor], list[dict[str, Any]]] | None = None
     for index, rate in enumerate(rates):
         model.load_state_dict(start)
         run = finetune(
@@ -235,10 +351,32 @@ def finetune_choosing_rate(
         history.extend({**entry, "start_lr": rate} for entry in run)
         score = min(entry["val_ade"] for entry in run)
         if best is None or score < best[0]:
-            best = (score, rate, {k: v.detach().clone() for k, v in model.state_dict().items()})
+            state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+            best = (score, rate, state, run)
     assert best is not None  # `rates` is never empty
     model.load_state_dict(best[2])
     gain, standard_error, kept = significant_gain(start_errors, val_errors(), val)
-    if not kept:
+    schedule = refit_schedule(best[3]) if kept and refit else []
+    if not kept or schedule:
         model.load_state_dict(start)
-    return FinetuneChoice(history, best[1], kept, gain, standard_error)
+    if schedule:
+        refit_run = refit_on_train_and_val(
+            model,
+            train,
+            val,
+            schedule=schedule,
+            batch_size=batch_size,
+            max_neighbors=max_neighbors,
+            seed=seed,
+            device=device,
+            progress=progress,
+        )
+        history.extend({**entry, "start_lr": best[1]} for entry in refit_run)
+    if progress is not None:
+        progress.skip_to(
+            first_unit
+            + finetune_units(
+                len(train), len(val), epochs=epochs, rates=len(rates), batch_size=batch_size
+            )
+        )
+    return FinetuneChoice(history, best[1], kept, gain, standard_error, len(schedule))

@@ -9,7 +9,8 @@ matrix product per group. The learning rate halves on a validation plateau (step
 once per epoch on the validation plan ADE, an earlier stage's own validation loss, not
 per batch); training stops early when validation stops improving, and the
 best-on-validation weights are kept (epoch 0, the uniform merge, included).
-Optionally the merged planner is then fine-tuned as an ordinary model (last stage).
+Optionally the merged planner is then fine-tuned as an ordinary model (last stage), and
+a kept fine-tune refit on target train and val together (`merge/finetune.py`).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from immp_core.merge.finetune import (
     PLATEAU_FACTOR,
     PLATEAU_PATIENCE,
     finetune_choosing_rate,
+    finetune_units,
 )
 from immp_core.merge.registry import MAX_EPOCHS, MAX_LR, MergeMethod, MethodParameter, register
 from immp_core.merge.task_vectors import GRANULARITIES
@@ -83,6 +85,13 @@ class LearnedMerge(MergeMethod):
             maximum=MAX_LR,
             optional=True,
         ),
+        MethodParameter(
+            "finetune_refit",
+            "bool",
+            True,
+            "refit a kept fine-tune on target train and val together, at the rate and for "
+            "the epochs val chose (false: serve the fine-tuned state val chose)",
+        ),
     )
 
     def run(self, context: MergeContext, params: dict[str, Any]) -> MethodOutput:
@@ -104,7 +113,14 @@ class LearnedMerge(MergeMethod):
         )
         steps = context.steps_per_epoch()
         rates = 1 if params["finetune_lr"] is not None else len(FINETUNE_LRS)
-        context.progress.plan((params["epochs"] + rates * finetune_epochs) * steps)
+        finetuning = finetune_units(
+            len(context.train),
+            len(context.val),
+            epochs=finetune_epochs,
+            rates=rates,
+            batch_size=context.batch_size,
+        )
+        context.progress.plan(params["epochs"] * steps + finetuning)
 
         criterion = context.criterion
         best_score = context.val_score(vectors.merge(weights.detach()))
@@ -170,6 +186,7 @@ class LearnedMerge(MergeMethod):
                 epochs=finetune_epochs,
                 lr=params["finetune_lr"],
                 patience=params["patience"],
+                refit=params["finetune_refit"],
                 batch_size=context.batch_size,
                 max_neighbors=context.max_neighbors,
                 seed=context.seed,
@@ -178,9 +195,12 @@ class LearnedMerge(MergeMethod):
             )
             history.extend(choice.history)
             parameters = {name: p.detach() for name, p in model.named_parameters()}
-            selected["finetune_val_ade"] = min(entry["val_ade"] for entry in choice.history)
+            selected["finetune_val_ade"] = min(
+                entry["val_ade"] for entry in choice.history if entry["phase"] == "finetune"
+            )
             selected["finetune_lr"] = choice.rate
             selected["finetune_kept"] = choice.kept
+            selected["finetune_refit_epochs"] = choice.refit_epochs
             selected["finetune_val_gain"] = choice.val_gain
             # None where val holds too few agents to measure its noise (JSON has no inf).
             error = choice.val_gain_standard_error

@@ -29,8 +29,8 @@ MAX_LAMBDA = 100.0
 
 @dataclass(frozen=True)
 class MethodParameter:
-    """One declared parameter; `kind` is "int", "float", "str" or "floats" (a list of at
-    most `max_items`, each within `minimum` and `maximum`)."""
+    """One declared parameter; `kind` is "int", "float", "str", "bool" or "floats" (a list
+    of at most `max_items`, each within `minimum` and `maximum`)."""
 
     name: str
     kind: str
@@ -61,6 +61,12 @@ class MethodParameter:
                 known = ", ".join(self.choices or ())
                 raise InvalidParameterError(
                     f"parameter '{self.name}' must be one of {known}, not {value!r}"
+                )
+            return value
+        if self.kind == "bool":
+            if not isinstance(value, bool):
+                raise InvalidParameterError(
+                    f"parameter '{self.name}' must be true or false, not {value!r}"
                 )
             return value
         return self._number(value, int if self.kind == "int" else float)

@@ -4,6 +4,8 @@ On both target val and test: the merged planner, the merge before its fine-tune 
 there was one), constant velocity (doing nothing clever) and the pool's best member.
 The best member is chosen on target VAL, never on test, so its test figure is one a user
 could really have got; `change_vs` gives the merged ADE relative to each alternative.
+A split's `in_sample` names the candidates that trained on it (the merged planner on val
+once its fine-tune was refit on train and val): their figures there are not held out.
 """
 
 from __future__ import annotations
@@ -82,6 +84,7 @@ def evaluate_job(
             for checkpoint_id, metrics in zip(member_ids, member_val, strict=True)
         },
     }
+    refit = result.lineage.get("selected", {}).get("finetune_refit_epochs", 0) > 0
     for split in EVALUATED_SPLITS:
         samples = splits[split]
         scores = {name: _finite(evaluate(model, samples)) for name, model in candidates.items()}
@@ -97,5 +100,6 @@ def evaluate_job(
                 for name in scores
                 if name != "merged"
             },
+            "in_sample": ["merged"] if refit and split == "val" else [],
         }
     return evaluation

@@ -364,6 +364,9 @@ def finetune_decision(result: MergeResult) -> dict[str, Any]:
             "lr": selected["finetune_lr"],
             "val_gain": selected["finetune_val_gain"],
             "val_gain_standard_error": selected["finetune_val_gain_standard_error"],
+            # The held-out val ADE of the state val chose, before any refit saw val.
+            "val_ade": selected["finetune_val_ade"],
+            "refit_epochs": selected["finetune_refit_epochs"],
         }
     }
 

@@ -393,13 +393,26 @@ def check_evaluation(metrics: dict, pool: dict, tiny_models, merged: Checkpoint)
             "constant_velocity",
             "best_member",
         }
-    # The fine-tune's decision: kept, the served model is it (its val gain over the merge);
-    # dropped, the served model is the merge.
+    # The fine-tune's decision: kept, the served model is its refit on train and val (so
+    # val is no longer held out for it); dropped, the served model is the merge.
     tune = metrics["finetune"]
-    assert set(tune) == {"kept", "lr", "val_gain", "val_gain_standard_error"}
+    assert set(tune) == {
+        "kept",
+        "lr",
+        "val_gain",
+        "val_gain_standard_error",
+        "val_ade",
+        "refit_epochs",
+    }
     val = metrics["target_val"]
-    served_gain = val["merged_before_finetune"]["ade"] - val["merged"]["ade"]
-    assert served_gain == pytest.approx(tune["val_gain"] if tune["kept"] else 0.0, abs=1e-5)
+    before = val["merged_before_finetune"]["ade"]
+    assert tune["val_ade"] == pytest.approx(before - tune["val_gain"], abs=1e-5)
+    assert metrics["target_test"]["in_sample"] == []
+    if tune["kept"]:
+        assert tune["refit_epochs"] > 0 and val["in_sample"] == ["merged"]
+    else:
+        assert tune["refit_epochs"] == 0 and val["in_sample"] == []
+        assert val["merged"]["ade"] == pytest.approx(before, abs=1e-5)
 
 
 def submitted_params(env, body: dict) -> dict[str, Any]:

@@ -7,6 +7,9 @@ it stops early as the experiment's would, the best one and the test ADE of the s
 kept, beside the merge and constant velocity, which rate target val chooses, and its
 val gain over the merge with the agent-clustered standard error (and the window-level
 one, for comparison) that decides whether IMMP + Finetune keeps it (`significance`).
+Each rate's run is also refit from the same start on train and val together, for the
+epochs and at the rates val chose (`refit_on_train_and_val`), and its test ADE printed:
+what the refit a kept fine-tune now gets changes on test.
 Test ADE is printed to read, never used to choose.
 Usage: python benchmarks/finetune_rates.py --target thor --arch gametheoretic --pool-dir DIR
 """
@@ -25,7 +28,12 @@ from immp_core.evaluate import evaluate
 from immp_core.experiment.budget import Budget
 from immp_core.experiment.runner import merge_pool
 from immp_core.merge import run_merge
-from immp_core.merge.finetune import FINETUNE_LRS, finetune
+from immp_core.merge.finetune import (
+    FINETUNE_LRS,
+    finetune,
+    refit_on_train_and_val,
+    refit_schedule,
+)
 from immp_core.merge.significance import agent_clusters, significant_gain
 from immp_core.merge.validation import plan_errors
 
@@ -60,7 +68,7 @@ def main() -> None:
     print(f"{args.target}/{args.arch}, seed {args.seed}: ADE val / test")
     print(f"  constant velocity  {cv['val']:.4f} / {cv['test']:.4f}")
     print(f"  IMMP (the start)   {start['val']:.4f} / {start['test']:.4f}")
-    best: tuple[float, float, np.ndarray] | None = None
+    best: tuple[float, float, np.ndarray, float | None] | None = None
     for lr in FINETUNE_LRS:
         model = merged_model()
         history = finetune(
@@ -77,8 +85,22 @@ def main() -> None:
         test = evaluate(model, splits["test"])["ade"]
         curve = " ".join(f"{entry['val_ade']:.3f}" for entry in history)
         print(f"  fine-tune at {lr:g}: kept val {kept:.4f} / test {test:.4f}; val by epoch {curve}")
+        schedule = refit_schedule(history)
+        refit_test = None
+        if schedule:
+            refit = merged_model()
+            refit_on_train_and_val(
+                refit,
+                splits["train"],
+                splits["val"],
+                schedule=schedule,
+                batch_size=budget.batch_size,
+                seed=args.seed,
+            )
+            refit_test = evaluate(refit, splits["test"])["ade"]
+            print(f"    refit on train + val, {len(schedule)} epochs: test {refit_test:.4f}")
         if best is None or kept < best[0]:
-            best = (kept, lr, plan_errors(model, **errors))
+            best = (kept, lr, plan_errors(model, **errors), refit_test)
     assert best is not None
     gain, error, significant = significant_gain(start_errors, best[2], splits["val"])
     window_level = (start_errors - best[2]).std(ddof=1) / np.sqrt(len(start_errors))
@@ -88,6 +110,8 @@ def main() -> None:
         f"error {error:.4f} over {agents} agents (window-level {window_level:.4f} over "
         f"{len(start_errors)} windows); {'kept' if significant else 'not kept: the merge stays'}"
     )
+    if significant and best[3] is not None:
+        print(f"served (refit): test {best[3]:.4f}")
 
 
 if __name__ == "__main__":

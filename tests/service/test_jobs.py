@@ -449,6 +449,8 @@ def other_value(parameter: MethodParameter) -> Any:
         return next(c for c in parameter.choices if c != parameter.default)
     if parameter.kind == "floats":
         return [0.5, 0.25]
+    if parameter.kind == "bool":
+        return not parameter.default
     if parameter.kind == "int":
         return int(parameter.default or parameter.minimum or 0) + 1
     return float(parameter.default or 1.0) / 2
@@ -460,6 +462,8 @@ def bad_value(parameter: MethodParameter) -> Any:
         return "no-such-choice" if parameter.choices else 42
     if parameter.kind == "floats":
         return []
+    if parameter.kind == "bool":
+        return 1  # a number, not true or false
     return -1 if parameter.minimum is not None and parameter.minimum >= 0 else "many"
 
 

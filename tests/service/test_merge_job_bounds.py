@@ -14,7 +14,7 @@ from immp_core.merge import merge_method, merge_methods
 from immp_core.merge.registry import MethodParameter
 
 DECLARED = [(m, p) for m in merge_methods() for p in merge_method(m).declared()]
-NUMERIC = [(m, p) for m, p in DECLARED if p.kind != "str"]
+NUMERIC = [(m, p) for m, p in DECLARED if p.kind not in ("str", "bool")]
 
 
 def past_maximum(parameter: MethodParameter) -> list[Any]:

@@ -125,6 +125,8 @@ def report(metrics: dict) -> None:
             change = figures["change_vs"].get(name)
             relative = "" if change is None else f"merged {100 * change:+.1f} %"
             label = f"best member ({best['label']})" if name == "best_member" else name
+            if name in figures.get("in_sample", []):
+                label += " (trained on this split)"
             print(
                 f"  {label:42s} {figures[name]['ade']:.3f}  {figures[name]['fde']:.3f}  {relative}"
             )
@@ -136,6 +138,11 @@ def report(metrics: dict) -> None:
             f"standard error {'-' if error is None else f'{error:.4f}'}: "
             f"{'kept' if tune['kept'] else 'not kept, the merge is served'}"
         )
+        if tune.get("refit_epochs"):
+            print(
+                f"  its val ADE before the refit {tune['val_ade']:.3f}; refit on train + val for "
+                f"{tune['refit_epochs']} epochs"
+            )
     change = metrics["target_test"]["change_vs"]["constant_velocity"]
     verdict = "meets" if change is not None and change <= -0.05 else "misses"
     print(f"the bar (merged ADE at least 5 % below constant velocity on test): {verdict}")

@@ -117,6 +117,13 @@ def run(args: argparse.Namespace) -> int:
         f"{stage['stage']} {len(stage['members'])}{' carried' if stage['carried'] else ''}"
         for stage in result.lineage["stages"]
     )
+    selected = result.lineage["selected"]
+    if selected.get("finetune_refit_epochs"):
+        # The refit trained on val: its val figures are not held out; the chosen state's were.
+        shown += (
+            f" (in-sample: the fine-tune was refit on train + val; held out, the state val "
+            f"chose had ade={selected['finetune_val_ade']:.4g})"
+        )
     print(
         f"{args.out}: {args.method} of {len(pool.members)} checkpoints ({stages}), "
         f"sha256 {sha256}; target val {shown}"

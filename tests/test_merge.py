@@ -21,7 +21,7 @@ from immp_core.errors import (
     UnknownNameError,
 )
 from immp_core.evaluate import evaluate
-from immp_core.merge import merge_methods, run_merge
+from immp_core.merge import merge_methods, run_merge, significance
 from immp_core.merge.compatibility import member_labels
 from immp_core.merge.context import MergeContext, Progress
 from immp_core.merge.ensemble import ensemble_avg, ensemble_wta
@@ -443,6 +443,26 @@ def test_cli_writes_a_merged_model_with_lineage(theta0, pool, tmp_path: Path, ca
     assert lineage is not None and lineage["method"] == "immp"
     assert set(lineage["weights"]) == set(member_labels(pool))
     assert {"ade", "fde", "cr", "mr"} <= set(merged.meta.metrics)
+
+
+@pytest.mark.parametrize("refit", [True, False])
+def test_cli_says_when_its_val_figures_are_in_sample(
+    theta0, pool, tmp_path: Path, capsys, monkeypatch, refit
+):
+    # Every fine-tune that gains is kept, so a refit runs unless it is turned off.
+    monkeypatch.setattr(significance, "SIGNIFICANT_STANDARD_ERRORS", 0.0)
+    write_pool(tmp_path / "pool", theta0, pool)
+    out = tmp_path / "merged.safetensors"
+    args = ["merge", "--pool", str(tmp_path / "pool"), "--target", "thor", "--method", "immp"]
+    args += ["--epochs", "1", "--finetune-epochs", "2", "--batch-size", "256"]
+    args += ["--max-neighbors", "8", "--no-progress", "--out", str(out)]
+    if not refit:
+        args += ["--param", "finetune_refit=false"]
+    assert main(args) == 0
+    selected = load_checkpoint(out).meta.lineage["selected"]
+    assert selected["finetune_kept"]
+    assert (selected["finetune_refit_epochs"] > 0) is refit
+    assert ("in-sample" in capsys.readouterr().out) is refit
 
 
 def test_immp_learns_at_the_backbones_rate_unless_told(theta0, pool, splits: Splits):

@@ -98,7 +98,8 @@ def main() -> None:
                 seed=args.seed,
             )
             refit_test = evaluate(refit, splits["test"])["ade"]
-            print(f"    refit on train + val, {len(schedule)} epochs: test {refit_test:.4f}")
+            epochs = f"{len(schedule)} epoch{'s' if len(schedule) > 1 else ''}"
+            print(f"    refit on train + val, {epochs}: test {refit_test:.4f}")
         if best is None or kept < best[0]:
             best = (kept, lr, plan_errors(model, **errors), refit_test)
     assert best is not None

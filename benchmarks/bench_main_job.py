@@ -10,6 +10,7 @@ the merge before its fine-tune, constant velocity and the pool's best member on 
 
     .venv/bin/python benchmarks/bench_main_job.py --pool-out DIR   # build, keep, judge
     .venv/bin/python benchmarks/bench_main_job.py --pool DIR       # a pool built before
+    .venv/bin/python benchmarks/bench_main_job.py --pool DIR --no-refit  # finetune_refit: false
 """
 
 from __future__ import annotations
@@ -32,6 +33,9 @@ def main() -> None:
     parser.add_argument(
         "--pool-out", type=Path, help="build the default pool here and keep it (default: temp)"
     )
+    parser.add_argument(
+        "--no-refit", action="store_true", help="the job serves the fine-tune val chose, not refit"
+    )
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         pool_dir = args.pool
@@ -52,6 +56,7 @@ def main() -> None:
                 "architecture": architecture,
                 "target_dataset_id": dataset["id"],
                 "pool_filter": {"domains": domains},
+                **({"params": {"finetune_refit": False}} if args.no_refit else {}),
             }
             start = time.perf_counter()
             job = zoo.watch_job(zoo.submit_job(**body)["id"])

@@ -10,6 +10,7 @@ in its own world frame (a coordinate and a frame offset) and with points missing
 Printed: the job's target-test figures (the later 20 % of the recording in time) for the
 merged planner, constant velocity and the pool's best member chosen on target val, and
 the merged ADE relative to each (the bar: at least 5 % below constant velocity).
+`--no-refit` sets the one non-default parameter `finetune_refit: false`, to compare.
 
     .venv/bin/python benchmarks/bench_new_site.py --site zara2 --epochs 1 --epoch-samples 300 \
         --fraction 0.35                                                # a smoke test
@@ -82,6 +83,9 @@ def main() -> None:
         "--fraction", type=float, default=1.0, help="upload the first part of the recording"
     )
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--no-refit", action="store_true", help="the job serves the fine-tune val chose, not refit"
+    )
     args = parser.parse_args()
 
     sources = sources_for(args.site)
@@ -103,6 +107,7 @@ def main() -> None:
                 "architecture": args.arch,
                 "target_dataset_id": dataset["id"],
                 "pool_filter": {"domains": sources},
+                **({"params": {"finetune_refit": False}} if args.no_refit else {}),
             }
             start = time.perf_counter()
             job = zoo.watch_job(zoo.submit_job(**body)["id"])

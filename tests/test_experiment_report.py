@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 import pytest
+import torch
 
 from immp_core.experiment.budget import Budget
 from immp_core.experiment.plots import plot_source_ranking, plot_weight_heatmap
@@ -52,6 +53,9 @@ def test_reports_are_written_in_table_layout(tmp_path: Path) -> None:
     payload = json.loads((tmp_path / "results.json").read_text())
     assert payload["config"]["imitation_loss"] == "displacement"
     assert len(payload["runs"]) == 4 and payload["command"].startswith("immp experiment")
+    # What a bit-for-bit rerun needs: trained checkpoints depend on the thread count.
+    assert payload["torch_threads"] == torch.get_num_threads()
+    assert payload["openmp_waits"]
     with (tmp_path / "results.csv").open() as handle:
         assert [row["method"] for row in csv.DictReader(handle)] == ["immp", "ensemble_avg"]
 

@@ -11,10 +11,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from immp_core.experiment.ranking import source_ranking
 from immp_core.experiment.runner import ExperimentResult, MethodRun
 from immp_core.models.registry import architecture_class
+from immp_core.openmp import describe_waits
 
 TABLE_METRICS = ("ade", "cr", "fde", "mr", "jerk")  # the paper's column order, then jerk
 CR_NOTE = (
@@ -140,6 +142,10 @@ def write_reports(
         "config": result.config,
         "command": command,
         "wall_seconds": wall_seconds,
+        # Float sums, and so every trained checkpoint, depend on the thread count: a
+        # rerun reproduces these figures bit for bit only at the same count.
+        "torch_threads": torch.get_num_threads(),
+        "openmp_waits": describe_waits(),
         "pool_seconds": result.pool_seconds,
         "pool_seeds": result.pool_seeds,
         "pool_interval": result.budget.pool_interval(result.architecture),

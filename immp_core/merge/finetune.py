@@ -188,19 +188,24 @@ def refit_on_train_and_val(
     seed: int = 0,
     device: torch.device | str = "cpu",
     progress: Progress | None = None,
+    forecasts: tuple[np.ndarray | None, np.ndarray | None] | None = None,
 ) -> list[dict[str, Any]]:
     """Train `model`'s last stage in place on `train` and `val` together, epoch e at the
     learning rate `schedule[e - 1]`, and keep the last state; return per-epoch history.
 
     Nothing is held out, so nothing can stop it early: `schedule` is a fine-tune's
     chosen run replayed, as many epochs as val chose and each at the rate that run had
-    reached by then (`refit_schedule`).
+    reached by then (`refit_schedule`). `forecasts`: as `finetune`'s; a sample's frozen
+    forecast is its own, so the joined set's are train's followed by val's.
     """
     samples = concat([train, val])
     optimizer = _last_stage_optimizer(model, schedule[0], device)
-    forecasts = model.frozen_forecasts(
-        samples, model.stages[-1], batch_size=batch_size, max_neighbors=max_neighbors, device=device
+    train_forecasts, val_forecasts = forecasts or frozen_split_forecasts(
+        model, train, val, batch_size=batch_size, max_neighbors=max_neighbors, device=device
     )
+    joined = None
+    if train_forecasts is not None and val_forecasts is not None:
+        joined = np.concatenate([train_forecasts, val_forecasts])
     history: list[dict[str, Any]] = []
     for epoch, lr in enumerate(schedule, start=1):
         for group in optimizer.param_groups:
@@ -215,7 +220,7 @@ def refit_on_train_and_val(
             seed=seed,
             device=device,
             progress=progress,
-            forecasts=forecasts,
+            forecasts=joined,
         )
         history.append(
             {
@@ -276,6 +281,7 @@ class FinetuneChoice:
     history: list[dict[str, Any]]
     rate: float
     kept: bool
+    val_ade: float  # the best run's best val plan ADE, held out (measured before any refit)
     val_gain: float  # the best run's val plan ADE gain over the start, metres
     val_gain_standard_error: float  # agent-clustered
     refit_epochs: int  # epochs of the refit on train and val; 0: none ran
@@ -370,6 +376,7 @@ def finetune_choosing_rate(
             seed=seed,
             device=device,
             progress=progress,
+            forecasts=forecasts,
         )
         history.extend({**entry, "start_lr": best[1]} for entry in refit_run)
     if progress is not None:
@@ -379,4 +386,4 @@ def finetune_choosing_rate(
                 len(train), len(val), epochs=epochs, rates=len(rates), batch_size=batch_size
             )
         )
-    return FinetuneChoice(history, best[1], kept, gain, standard_error, len(schedule))
+    return FinetuneChoice(history, best[1], kept, best[0], gain, standard_error, len(schedule))

@@ -195,9 +195,7 @@ class LearnedMerge(MergeMethod):
             )
             history.extend(choice.history)
             parameters = {name: p.detach() for name, p in model.named_parameters()}
-            selected["finetune_val_ade"] = min(
-                entry["val_ade"] for entry in choice.history if entry["phase"] == "finetune"
-            )
+            selected["finetune_val_ade"] = choice.val_ade
             selected["finetune_lr"] = choice.rate
             selected["finetune_kept"] = choice.kept
             selected["finetune_refit_epochs"] = choice.refit_epochs

@@ -15,7 +15,10 @@ Both sides wait as every `immp` verb does (immp_core/openmp.py). Printed: p50 /
 p99 latency and throughput of each, the CPU time per request of the server (all its
 processes) and of this process and, with one worker, the mean scenes per server forward
 (its /metrics) for the HTTP rows, and the two target ratios per worker count, all from
-this one run. Not a test.
+this one run. A last HTTP row, "http stack alone", times the same client against an app
+that answers every request with a fixed real answer under the same uvicorn
+(fixed_answer_app.py): its ratios are the most any app on this stack can reach here.
+Not a test.
 
     .venv/bin/python benchmarks/bench_plan.py [--requests 200] [--workers 1,2]
 """
@@ -44,7 +47,7 @@ from urllib.parse import urlsplit
 
 import numpy as np
 import torch
-from served import Server, running_server
+from served import Server, running_fixed_answer_server, running_server
 
 from immp_core.checkpoints import Checkpoint, CheckpointMeta, checkpoint_to_bytes, read_header
 from immp_core.export import traced_planner
@@ -56,6 +59,7 @@ from service.checkpoints import register_checkpoint
 from service.client import ZooClient, checkpoint_metadata
 from service.demo import scene_at, thor_table
 from service.plan_batcher import plan_requests
+from service.routes.plan import PlanOut
 from service.settings import Settings
 from service.stores.blobs import blob_store_for_url
 from service.stores.metadata import metadata_store_for_url
@@ -63,6 +67,7 @@ from service.stores.records import NewModel, Role
 from service.stores.sql import create_sql_engine
 
 CLIENTS = (1, 32)
+STACK_ALONE = "http stack alone"
 
 
 def server_http_stack() -> str:
@@ -212,6 +217,9 @@ def main() -> None:
                 over_http |= measure_http(
                     server, workers, model_id, token, scenes_json, args.requests
                 )
+        answer = fixed_answer(model_id, merged, scenes[0])
+        with running_fixed_answer_server(answer, Path(tmp)) as server:
+            stack_alone = measure_stack_alone(server, model_id, scenes_json, args.requests)
     singles, batched = measure_in_process(merged, scenes, args.requests)
     single_name = min(singles, key=singles.__getitem__)
     batched_name = max(batched, key=batched.__getitem__)
@@ -234,6 +242,13 @@ def main() -> None:
                 f"{latency_ratio:.2f}x (target <= 2x); {max(CLIENTS)} clients: http scenes/s / "
                 f"in-process batched scenes/s = {throughput_ratio:.2f} (target >= 0.50)"
             )
+    # No app served by this stack answers faster than the stack with nothing behind it.
+    print(
+        f"{STACK_ALONE} against best, the most any app on this stack can reach: 1 client: "
+        f"p50 / in-process p50 = {stack_alone[1][0] / singles[single_name]:.2f}x; "
+        f"{max(CLIENTS)} clients: scenes/s / in-process batched scenes/s = "
+        f"{stack_alone[max(CLIENTS)][1] / batched[batched_name]:.2f}"
+    )
 
 
 def row(clients: int, name: str, latencies: list[float], rate: float, tail: str = "") -> None:
@@ -249,7 +264,7 @@ def measure_http(
     scenes_json: list[dict],
     requests: int,
 ) -> dict[tuple[int, str], tuple[float, float]]:
-    """(clients, path) -> (p50 s, scenes/s) over HTTP, each row printed as it is measured."""
+    """(clients, path) -> (p50 ms, scenes/s) over HTTP, each row printed as it is measured."""
     bodies = [json.dumps({"model_id": model_id, "scenes": [s]}).encode() for s in scenes_json]
     # One connection per client thread, as robots would have, made before the clock starts.
     thin = [ThinClient(server.url, token) for _ in range(max(CLIENTS))]
@@ -287,6 +302,37 @@ def measure_http(
             results[clients, name] = percentile_ms(latencies, 50), requests / wall
             tail = f" {server_cpu:18.3f} {client_cpu:18.3f} {per_forward}"
             row(clients, name, latencies, requests / wall, tail)
+    return results
+
+
+def fixed_answer(model_id: str, merged: Checkpoint, scene: Scene) -> bytes:
+    """The bytes `/plan` answers for `scene`, for the stack-alone server to send back."""
+    plans = plan_requests(traced_planner(merged.build_model()), [[scene]])[0]
+    assert isinstance(plans, np.ndarray)
+    return PlanOut(model_id=model_id, plans=plans.tolist()).model_dump_json().encode()
+
+
+def measure_stack_alone(
+    server: Server, model_id: str, scenes_json: list[dict], requests: int
+) -> dict[int, tuple[float, float]]:
+    """clients -> (p50 ms, requests/s) of the thin client against the fixed-answer app."""
+    bodies = [json.dumps({"model_id": model_id, "scenes": [s]}).encode() for s in scenes_json]
+    thin = [ThinClient(server.url, "unused") for _ in range(max(CLIENTS))]
+    for client in range(max(CLIENTS)):
+        thin[client].plan(bodies[client % len(bodies)])  # connects before the clock starts
+
+    def call(client: int, i: int) -> None:
+        thin[client].plan(bodies[i % len(bodies)])
+
+    results = {}
+    for clients in CLIENTS:
+        server_cpu, client_cpu = server.cpu_seconds(), time.process_time()
+        latencies, wall = run_clients(clients, requests, call)
+        server_cpu = (server.cpu_seconds() - server_cpu) / requests * 1e3
+        client_cpu = (time.process_time() - client_cpu) / requests * 1e3
+        results[clients] = percentile_ms(latencies, 50), requests / wall
+        tail = f" {server_cpu:18.3f} {client_cpu:18.3f} {'-':>14s}"
+        row(clients, STACK_ALONE, latencies, requests / wall, tail)
     return results
 
 

@@ -65,18 +65,21 @@ def _cpu_seconds(pid: int) -> float:
 
 
 @contextmanager
-def running_server(data_dir: Path, workers: int = 1) -> Iterator[Server]:
-    """`immp serve --data-dir data_dir --workers N` on a free loopback port; it stops after."""
+def _running(
+    command: list[str], log_path: Path, cwd: Path, env: dict[str, str] | None = None
+) -> Iterator[tuple[str, int]]:
+    """`command` + `--port P` in a child process on a free loopback port P, once its
+    /readyz answers 200: (its URL, its pid); it stops after."""
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
-    log = (data_dir / "server.log").open("wb")
-    command = ["serve", "--port", str(port), "--data-dir", str(data_dir), "--workers", str(workers)]
+    log = log_path.open("wb")
     server = subprocess.Popen(
-        [sys.executable, "-m", "immp_core.cli", *command],
-        cwd=REPO,
+        [*command, "--port", str(port)],
+        cwd=cwd,
         stdout=log,
         stderr=subprocess.STDOUT,
+        env=None if env is None else {**os.environ, **env},
     )
     url = f"http://127.0.0.1:{port}"
     try:
@@ -88,13 +91,34 @@ def running_server(data_dir: Path, workers: int = 1) -> Iterator[Server]:
             except httpx.TransportError:
                 pass
             if server.poll() is not None or time.monotonic() > deadline:
-                raise SystemExit(f"server did not start; see {data_dir / 'server.log'}")
+                raise SystemExit(f"server did not start; see {log_path}")
             time.sleep(0.2)
-        yield Server(url, server.pid)
+        yield url, server.pid
     finally:
         server.terminate()
         server.wait(timeout=60)
         log.close()
+
+
+@contextmanager
+def running_server(data_dir: Path, workers: int = 1) -> Iterator[Server]:
+    """`immp serve --data-dir data_dir --workers N` on a free loopback port; it stops after."""
+    command = [sys.executable, "-m", "immp_core.cli", "serve"]
+    command += ["--data-dir", str(data_dir), "--workers", str(workers)]
+    with _running(command, data_dir / "server.log", REPO) as (url, pid):
+        yield Server(url, pid)
+
+
+@contextmanager
+def running_fixed_answer_server(answer: bytes, log_dir: Path) -> Iterator[Server]:
+    """`fixed_answer_app.py` (every request answered with `answer`) under uvicorn as
+    `immp serve` runs it (its default parser and loop, the access log on), one worker."""
+    answer_path = log_dir / "fixed-answer.json"
+    answer_path.write_bytes(answer)
+    command = [sys.executable, "-m", "uvicorn", "fixed_answer_app:app", "--host", "127.0.0.1"]
+    env = {"IMMP_FIXED_ANSWER": str(answer_path)}
+    with _running(command, log_dir / "fixed-answer.log", REPO / "benchmarks", env) as (url, pid):
+        yield Server(url, pid)
 
 
 @contextmanager

@@ -8,8 +8,11 @@ Layout of a pool directory:
   GameTheoretic forecaster members read `<domain>-forecaster-best_ade.safetensors`),
 - `manifest.json`: one entry per file (path, architecture, component, domain,
   selection, epoch, metrics, sha256 of the file, state_sha256 of its tensors,
-  theta0_sha256, aliases). Entries written before members had components lack the
-  field (their members are all of the last stage; the file's own header names it).
+  theta0_sha256, aliases) and, for members pre-merging trained, `trained_with`: the
+  thread count, OpenMP waits and device they trained under (`run_conditions.py`; a
+  rebuild under others gives other members). Entries written before members had
+  components lack the field (their members are all of the last stage; the file's own
+  header names it).
 
 Identical tensors are stored and counted once: when several roles of one training run
 hold the same state (the best-ADE epoch is often also the best-FDE one and an interval
@@ -28,7 +31,7 @@ import hashlib
 import json
 import os
 import tempfile
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -120,15 +123,22 @@ def write_theta0(pool_dir: str | Path, theta0: Checkpoint) -> Path:
     else:
         save_checkpoint(path, theta0)
     digest = hashlib.sha256(data).hexdigest()
-    _record(pool_dir, theta0, [_Written(path, digest, theta0.meta.theta0_sha256, theta0, [])])
+    written = [_Written(path, digest, theta0.meta.theta0_sha256, theta0, [])]
+    _record(pool_dir, theta0, written, trained_with=None)
     return path
 
 
-def add_members(pool_dir: str | Path, members: Iterable[Checkpoint]) -> list[Path]:
+def add_members(
+    pool_dir: str | Path,
+    members: Iterable[Checkpoint],
+    *,
+    trained_with: Mapping[str, Any] | None = None,
+) -> list[Path]:
     """Write members into a pool that has its theta_0; one file per distinct state.
 
     A member whose tensors equal an earlier one's becomes an alias of it. Roles given
-    again replace their old entries (a domain pre-merged anew).
+    again replace their old entries (a domain pre-merged anew). `trained_with` (the run's
+    `run_conditions`) goes into each entry written.
     """
     pool_dir = Path(pool_dir)
     theta0 = _load_theta0(pool_dir)
@@ -142,7 +152,7 @@ def add_members(pool_dir: str | Path, members: Iterable[Checkpoint]) -> list[Pat
     for state_hash, (ckpt, same) in distinct.items():
         path = pool_dir / member_filename(ckpt)
         written.append(_Written(path, save_checkpoint(path, ckpt), state_hash, ckpt, same[1:]))
-    _record(pool_dir, theta0, written)
+    _record(pool_dir, theta0, written, trained_with)
     return [entry.path for entry in written]
 
 
@@ -235,7 +245,12 @@ def _role_key(role: dict[str, Any], last_stage: str) -> tuple[str, str, str, int
     return (role.get("component", last_stage), role["domain"], role["selection"], epoch)
 
 
-def _record(pool_dir: Path, theta0: Checkpoint, written: list[_Written]) -> None:
+def _record(
+    pool_dir: Path,
+    theta0: Checkpoint,
+    written: list[_Written],
+    trained_with: Mapping[str, Any] | None,
+) -> None:
     """Add or replace the manifest entries of `written`; older entries of its roles go."""
     manifest = read_manifest(pool_dir)
     manifest["architecture"] = theta0.architecture
@@ -266,6 +281,7 @@ def _record(pool_dir: Path, theta0: Checkpoint, written: list[_Written]) -> None
             "state_sha256": item.state_sha256,
             "theta0_sha256": ckpt.meta.theta0_sha256,
             "aliases": [_role(alias) for alias in item.aliases],
+            **({} if trained_with is None else {"trained_with": dict(trained_with)}),
         }
     # theta_0 first, then by file name, so the manifest does not depend on write order.
     manifest["entries"] = sorted(

@@ -41,6 +41,7 @@ from immp_core.evaluate import evaluate
 from immp_core.models.base import Planner
 from immp_core.models.registry import build
 from immp_core.pool import add_members, write_theta0
+from immp_core.run_conditions import run_conditions
 
 # The selection rules of the pool, each keeping the epoch with the lowest value of a metric.
 BEST_SELECTIONS = {"best_ade": "ade", "best_fde": "fde", "best_cr": "cr", "best_mr": "mr"}
@@ -223,7 +224,8 @@ def pretrain_on_samples(
             if epoch % interval == 0:
                 members.append(_snapshot(model, stage, theta0, domain, "epoch", epoch, metrics))
     kept = [ckpt for _, ckpt in best.values()]
-    return [theta0_path, *add_members(out_dir, kept + members)]
+    written = add_members(out_dir, kept + members, trained_with=run_conditions(target))
+    return [theta0_path, *written]
 
 
 def _stage_epochs(

@@ -17,6 +17,7 @@ from immp_core.data.batch import collate
 from immp_core.data.domains import load_split
 from immp_core.errors import IncompatibleCheckpointsError, InvalidParameterError, UnknownNameError
 from immp_core.evaluate import evaluate
+from immp_core.openmp import describe_waits
 from immp_core.pool import add_members, load_pool, read_manifest
 from immp_core.pretrain import pretrain_domain
 
@@ -172,6 +173,19 @@ def test_theta0_is_byte_identical_across_domains_and_pools_merge(pools: dict[str
     assert sorted({m.meta.domain for m in both.members}) == ["thor", "zara1"]
     thor_best = load_pool(pools["zara1"], domains=["thor"], selections=["best_ade"])
     assert sorted(m.meta.component for m in thor_best.members) == ["forecaster", "planner"]
+
+
+def test_manifest_says_what_each_trained_member_trained_under(pools: dict[str, Path]) -> None:
+    # The module runs at one thread (one_thread): every trained entry must say so.
+    expected = {"torch_threads": 1, "openmp_waits": describe_waits(), "device": "cpu"}
+    entries = read_manifest(pools["thor"])["entries"]
+    trained = [entry for entry in entries if entry["selection"] != "init"]
+    assert trained and all(entry["trained_with"] == expected for entry in trained)
+    # theta_0 was drawn, not trained, and members added from elsewhere make no claim.
+    assert all("trained_with" not in e for e in entries if e["selection"] == "init")
+    add_members(pools["zara1"], load_pool(pools["thor"]).members)
+    copied = [e for e in read_manifest(pools["zara1"])["entries"] if e["domain"] == "thor"]
+    assert copied and all("trained_with" not in entry for entry in copied)
 
 
 def test_same_seed_same_files_on_cpu(pools: dict[str, Path]) -> None:

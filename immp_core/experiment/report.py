@@ -11,12 +11,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from immp_core.experiment.ranking import source_ranking
 from immp_core.experiment.runner import ExperimentResult, MethodRun
 from immp_core.models.registry import architecture_class
-from immp_core.openmp import describe_waits
+from immp_core.run_conditions import run_conditions
 
 TABLE_METRICS = ("ade", "cr", "fde", "mr", "jerk")  # the paper's column order, then jerk
 CR_NOTE = (
@@ -142,10 +141,8 @@ def write_reports(
         "config": result.config,
         "command": command,
         "wall_seconds": wall_seconds,
-        # Float sums, and so every trained checkpoint, depend on the thread count: a
-        # rerun reproduces these figures bit for bit only at the same count.
-        "torch_threads": torch.get_num_threads(),
-        "openmp_waits": describe_waits(),
+        # A rerun reproduces these figures bit for bit only under the same conditions.
+        **run_conditions(),
         "pool_seconds": result.pool_seconds,
         "pool_seeds": result.pool_seeds,
         "pool_interval": result.budget.pool_interval(result.architecture),

@@ -22,7 +22,7 @@ bitwise deterministic, so GPU runs give the same theta_0 but slightly different 
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -146,9 +146,17 @@ def pretrain_on_samples(
     stage_epochs: Mapping[str, int] | None = None,
     lr: float = 1e-3,
     draws: EpochDraws | None = None,
+    lr_schedule: Mapping[str, Sequence[float]] | None = None,
+    on_epoch: Callable[[str, int, float], None] | None = None,
 ) -> list[Path]:
     """Pre-merging on given train / val samples, labelled `domain` in the pool; each
-    epoch on `draws`' samples of `train` (None: all of them)."""
+    epoch on `draws`' samples of `train` (None: all of them).
+
+    `lr_schedule` replays a run: every stage trains as many epochs as its list holds,
+    epoch e at rate `lr_schedule[stage][e - 1]`, and its plateau schedule is not
+    stepped (`epochs` and `stage_epochs` are then unused). `on_epoch(stage, epoch, lr)`
+    is told the rate each epoch trained at, after it.
+    """
     for name, value in (("epochs", epochs), ("interval", interval), ("batch_size", batch_size)):
         if value < 1:
             raise InvalidParameterError(f"{name} must be at least 1, not {value}")
@@ -161,7 +169,11 @@ def pretrain_on_samples(
         raise InvalidParameterError(f"'{domain}' cannot name a source domain")
     theta0 = initial_checkpoint(architecture, config, seed)
     model = theta0.build_model()
-    counts = _stage_epochs(model, epochs, stage_epochs)
+    counts = (
+        _stage_epochs(model, epochs, stage_epochs)
+        if lr_schedule is None
+        else _replayed_epochs(model, lr_schedule)
+    )
     # Refuse a pool of another theta_0 before spending any time on training.
     theta0_path = write_theta0(out_dir, theta0)
     target = resolve_device(device)
@@ -187,6 +199,10 @@ def pretrain_on_samples(
         )
         train_forecasts = _DrawnForecasts(model, stage, train, batch_size, target)
         for epoch in bar:
+            if lr_schedule is not None:
+                for group in optimizer.param_groups:
+                    group["lr"] = lr_schedule[stage][epoch - 1]
+            epoch_lr = float(optimizer.param_groups[0]["lr"])
             drawn = np.arange(len(train)) if draws is None else draws.indices(stage_index, epoch)
             epoch_train = train if len(drawn) == len(train) else train.subset(drawn)
             train_loss = _train_epoch(
@@ -200,7 +216,10 @@ def pretrain_on_samples(
                 train_forecasts.of(drawn),
             )
             val_loss = _mean_loss(model, stage, val, batch_size, target, val_forecasts)
-            scheduler.step(val_loss)
+            if lr_schedule is None:
+                scheduler.step(val_loss)
+            if on_epoch is not None:
+                on_epoch(stage, epoch, epoch_lr)
             if final:
                 metrics = evaluate(
                     model,
@@ -244,6 +263,15 @@ def _stage_epochs(
             )
         counts[stage] = count
     return counts
+
+
+def _replayed_epochs(model: Planner, lr_schedule: Mapping[str, Sequence[float]]) -> dict[str, int]:
+    if set(lr_schedule) != set(model.stages) or not all(lr_schedule.values()):
+        raise InvalidParameterError(
+            f"a replayed run needs at least one epoch's rate for each stage of "
+            f"'{model.architecture}' ({', '.join(model.stages)}), got {sorted(lr_schedule)}"
+        )
+    return {stage: len(lr_schedule[stage]) for stage in model.stages}
 
 
 def _optimiser(

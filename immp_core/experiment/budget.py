@@ -45,6 +45,10 @@ class Budget:
     finetune_lr: float | None = None
     # A kept fine-tune runs again on target train + val at val's choices (merge/finetune.py).
     finetune_refit: bool = True
+    # Target only's run replayed from theta_0 on target train + val, up to the epoch val
+    # chose (experiment/training_baselines.py): every row that trains on the target
+    # then serves what it learned from train and val alike.
+    target_refit: bool = True
     patience: int = 6
     batch_size: int = 128
     pool: str = "all_metrics_epochs"  # which checkpoints of the pool the merges use

@@ -2,7 +2,10 @@
 
 All three start from the pool's theta_0 (the same initial weights the sources used) and
 keep their best epoch on a validation split:
-- Target only trains on the target train split, selected on target val.
+- Target only trains on the target train split, selected on target val; with the
+  budget's `target_refit` that run is then replayed from theta_0 on train and val
+  together (each stage at the rates it trained at, the last stage up to the epoch val
+  chose) and the replay is the row, as a kept fine-tune is refit (merge/finetune.py).
 - Domain Generalization trains on the union of the very samples the pool's sources
   trained on, epoch by epoch (each source's `epoch_samples` drawn from its train split
   under the pool's seed, `EpochDraws`), for as many epochs, and is selected on the union
@@ -23,7 +26,7 @@ import hashlib
 import json
 import os
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import torch
@@ -35,6 +38,7 @@ from immp_core.epoch_draws import EpochDraws
 from immp_core.experiment.budget import POOL_SEED, Budget
 from immp_core.merge.finetune import finetune_choosing_rate
 from immp_core.models.base import Planner
+from immp_core.models.registry import architecture_class
 from immp_core.pool import load_pool
 from immp_core.pretrain import pretrain_on_samples, source_train_split
 
@@ -50,8 +54,13 @@ def _trained_from_theta0(
     budget: Budget,
     device: torch.device,
     draws: EpochDraws | None = None,
+    lr_schedule: Mapping[str, Sequence[float]] | None = None,
+    on_epoch: Callable[[str, int, float], None] | None = None,
 ) -> Checkpoint:
-    """The best-on-val ADE checkpoint of a pre-merging-style run from theta_0."""
+    """The best-on-val ADE checkpoint of a pre-merging-style run from theta_0; with
+    `lr_schedule`, the last epoch of that replayed run instead."""
+    last_stage = architecture_class(theta0.architecture).stages[-1]
+    last_epoch = None if lr_schedule is None else len(lr_schedule[last_stage])
     with tempfile.TemporaryDirectory() as pool_dir:
         pretrain_on_samples(
             theta0.architecture,
@@ -60,15 +69,20 @@ def _trained_from_theta0(
             val,
             pool_dir,
             epochs=epochs,
-            interval=epochs,
+            interval=epochs if last_epoch is None else last_epoch,
             seed=seed,
             config=theta0.config,
             batch_size=budget.batch_size,
             device=device,
             progress=True,
             draws=draws,
+            lr_schedule=lr_schedule,
+            on_epoch=on_epoch,
         )
-        return load_pool(pool_dir, selections=["best_ade"]).last_stage_members()[0]
+        if last_epoch is None:
+            return load_pool(pool_dir, selections=["best_ade"]).last_stage_members()[0]
+        epochs_kept = load_pool(pool_dir, selections=["epoch"]).last_stage_members()
+        return next(member for member in epochs_kept if member.meta.epoch == last_epoch)
 
 
 def target_only(
@@ -80,7 +94,8 @@ def target_only(
     budget: Budget,
     device: torch.device,
 ) -> Planner:
-    return _trained_from_theta0(
+    rates: dict[str, list[float]] = {}
+    chosen = _trained_from_theta0(
         theta0,
         "target",
         train,
@@ -89,7 +104,35 @@ def target_only(
         seed=seed,
         budget=budget,
         device=device,
+        on_epoch=lambda stage, _epoch, lr: rates.setdefault(stage, []).append(lr),
+    )
+    if not budget.target_refit:
+        return chosen.build_model()
+    return _trained_from_theta0(
+        theta0,
+        "target",
+        concat([train, val]),
+        val,  # in-sample here: the replay chooses nothing
+        epochs=budget.target_epochs,
+        seed=seed,
+        budget=budget,
+        device=device,
+        lr_schedule=refit_rates(
+            rates, architecture_class(theta0.architecture).stages[-1], chosen.meta.epoch
+        ),
     ).build_model()
+
+
+def refit_rates(
+    rates: Mapping[str, Sequence[float]], last_stage: str, chosen_epoch: int | None
+) -> dict[str, list[float]]:
+    """The rates a replay trains at: every epoch of each earlier stage (they ran to the
+    end), the last stage's up to the epoch val chose."""
+    if chosen_epoch is None or chosen_epoch < 1:
+        raise ValueError(f"a best-ADE checkpoint names its epoch, got {chosen_epoch!r}")
+    replay = {stage: list(stage_rates) for stage, stage_rates in rates.items()}
+    replay[last_stage] = replay[last_stage][:chosen_epoch]
+    return replay
 
 
 def generalization_samples(

@@ -265,7 +265,7 @@ def measure_http(
     requests: int,
 ) -> dict[tuple[int, str], tuple[float, float]]:
     """(clients, path) -> (p50 ms, scenes/s) over HTTP, each row printed as it is measured."""
-    bodies = [json.dumps({"model_id": model_id, "scenes": [s]}).encode() for s in scenes_json]
+    bodies = plan_bodies(model_id, scenes_json)
     # One connection per client thread, as robots would have, made before the clock starts.
     thin = [ThinClient(server.url, token) for _ in range(max(CLIENTS))]
     zoos = [ZooClient(server.url, token, timeout=60) for _ in range(max(CLIENTS))]
@@ -285,13 +285,8 @@ def measure_http(
     for clients in CLIENTS:
         for path, call in (("http", over_http), ("http ZooClient", over_zoo_client)):
             name = f"{path} {workers}w"
-            server_cpu, client_cpu = server.cpu_seconds(), time.process_time()
             carried, forwards = forward_totals(server.url)
-            latencies, wall = run_clients(clients, requests, call)
-            server_cpu, client_cpu = (
-                (server.cpu_seconds() - server_cpu) / requests * 1e3,
-                (time.process_time() - client_cpu) / requests * 1e3,
-            )
+            latencies, wall, server_cpu, client_cpu = timed_clients(server, clients, requests, call)
             carried_now, forwards_now = forward_totals(server.url)
             # /metrics is one worker's own: the mean is read with one worker only.
             per_forward = (
@@ -305,6 +300,26 @@ def measure_http(
     return results
 
 
+def plan_bodies(model_id: str, scenes_json: list[dict]) -> list[bytes]:
+    """One `/plan` request body per scene."""
+    return [json.dumps({"model_id": model_id, "scenes": [s]}).encode() for s in scenes_json]
+
+
+def timed_clients(
+    server: Server, clients: int, requests: int, call: Callable[[int, int], None]
+) -> tuple[list[float], float, float, float]:
+    """`run_clients`' latencies and wall time, and the CPU ms per request of the server and
+    of this process over them."""
+    server_cpu, client_cpu = server.cpu_seconds(), time.process_time()
+    latencies, wall = run_clients(clients, requests, call)
+    return (
+        latencies,
+        wall,
+        (server.cpu_seconds() - server_cpu) / requests * 1e3,
+        (time.process_time() - client_cpu) / requests * 1e3,
+    )
+
+
 def fixed_answer(model_id: str, merged: Checkpoint, scene: Scene) -> bytes:
     """The bytes `/plan` answers for `scene`, for the stack-alone server to send back."""
     plans = plan_requests(traced_planner(merged.build_model()), [[scene]])[0]
@@ -316,7 +331,7 @@ def measure_stack_alone(
     server: Server, model_id: str, scenes_json: list[dict], requests: int
 ) -> dict[int, tuple[float, float]]:
     """clients -> (p50 ms, requests/s) of the thin client against the fixed-answer app."""
-    bodies = [json.dumps({"model_id": model_id, "scenes": [s]}).encode() for s in scenes_json]
+    bodies = plan_bodies(model_id, scenes_json)
     thin = [ThinClient(server.url, "unused") for _ in range(max(CLIENTS))]
     for client in range(max(CLIENTS)):
         thin[client].plan(bodies[client % len(bodies)])  # connects before the clock starts
@@ -326,10 +341,7 @@ def measure_stack_alone(
 
     results = {}
     for clients in CLIENTS:
-        server_cpu, client_cpu = server.cpu_seconds(), time.process_time()
-        latencies, wall = run_clients(clients, requests, call)
-        server_cpu = (server.cpu_seconds() - server_cpu) / requests * 1e3
-        client_cpu = (time.process_time() - client_cpu) / requests * 1e3
+        latencies, wall, server_cpu, client_cpu = timed_clients(server, clients, requests, call)
         results[clients] = percentile_ms(latencies, 50), requests / wall
         tail = f" {server_cpu:18.3f} {client_cpu:18.3f} {'-':>14s}"
         row(clients, STACK_ALONE, latencies, requests / wall, tail)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 from pathlib import Path
 
@@ -470,3 +471,24 @@ def test_immp_learns_at_the_backbones_rate_unless_told(theta0, pool, splits: Spl
     assert planner_history(default)[0]["lr"] == theta0.build_model().merge_lr
     told = run_merge("immp", theta0, pool, *splits, {"epochs": 1, "lr": 0.02, "batch_size": 32})
     assert planner_history(told)[0]["lr"] == 0.02
+
+
+def test_keep_last_trains_every_epoch_at_its_rate_whatever_val_says(
+    theta0, pool, splits: Splits, monkeypatch: pytest.MonkeyPatch
+):
+    params = {"epochs": 5, "lr": 0.05, "batch_size": 32, "patience": 1}
+    scores = itertools.count()
+    # A val that improves every epoch: keep=best keeps the last epoch, its rate never halves.
+    monkeypatch.setattr(MergeContext, "val_score", lambda self, parameters: -next(scores))
+    improving = run_merge("immp", theta0, pool, *splits, params)
+    # A val that never improves: keep=best stops at once on the uniform start.
+    monkeypatch.setattr(MergeContext, "val_score", lambda self, parameters: 1.0)
+    flat = run_merge("immp", theta0, pool, *splits, params)
+    last = run_merge("immp", theta0, pool, *splits, {**params, "keep": "last"})
+    assert flat.lineage["selected"]["best_epoch"] == 0
+    assert last.lineage["selected"]["best_epoch"] == 5
+    # No plateau halving and no early stop on the flat val: every epoch at the given rate.
+    assert [entry["lr"] for entry in planner_history(last)] == [0.05] * 6
+    assert last.state.keys() == improving.state.keys()
+    for name, tensor in last.state.items():
+        assert torch.equal(tensor, improving.state[name]), name

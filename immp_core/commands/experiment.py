@@ -19,6 +19,7 @@ from immp_core.experiment.plots import plot_immp_ranking, plot_sample_plans, plo
 from immp_core.experiment.report import source_rankings, write_reports
 from immp_core.experiment.runner import ExperimentResult, run_experiment
 from immp_core.losses import IMITATION_LOSSES
+from immp_core.merge.learned import KEEP_CHOICES
 from immp_core.models.registry import architecture_class
 
 
@@ -66,6 +67,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--merge-lr", type=float, default=None, help="IMMP weight rate (default: the backbone's)"
     )
     parser.add_argument(
+        "--merge-keep",
+        choices=KEEP_CHOICES,
+        default=defaults.merge_keep,
+        help="IMMP weights kept: best on target val (early stopping) or last (every epoch at "
+        "the constant rate, Alg. 1 as written)",
+    )
+    parser.add_argument(
         "--finetune-lr",
         type=float,
         default=defaults.finetune_lr,
@@ -100,6 +108,7 @@ def experiment(args: argparse.Namespace) -> int:
         patience=args.patience,
         batch_size=args.batch_size,
         merge_lr=args.merge_lr,
+        merge_keep=args.merge_keep,
         finetune_lr=args.finetune_lr,
         pool=args.pool,
         forecaster_pool=args.forecaster_pool,

@@ -39,6 +39,9 @@ class Budget:
     # and was the best granularity on target val. A val grid would triple the merge cost
     # per seed and add a choice the paper does not make.
     merge_lr: float | None = None
+    # Which IMMP weights a merge keeps (`merge.learned.KEEP_CHOICES`): "best" on target val
+    # with early stopping, or "last", every epoch at the constant rate as Alg. 1 is written.
+    merge_keep: str = "best"
     finetune_epochs: int = 15  # IMMP + fine-tune and domain adaptation
     # None: each rate of `merge.finetune.FINETUNE_LRS` from the same start, the best on
     # target val kept, for IMMP + Finetune and Domain Adaptation alike.
@@ -66,6 +69,7 @@ class Budget:
                 granularity="module",
                 epochs=self.merge_epochs,
                 lr=self.merge_lr_for(architecture),
+                keep=self.merge_keep,
                 patience=self.patience,
                 finetune_epochs=self.finetune_epochs,
                 finetune_lr=self.finetune_lr,

@@ -8,7 +8,9 @@ DIPP), evaluated by `torch.func.functional_call` on tensors rebuilt every step w
 matrix product per group. The learning rate halves on a validation plateau (stepped
 once per epoch on the validation plan ADE, an earlier stage's own validation loss, not
 per batch); training stops early when validation stops improving, and the
-best-on-validation weights are kept (epoch 0, the uniform merge, included).
+best-on-validation weights are kept (epoch 0, the uniform merge, included). With
+`keep="last"` the weights train for every epoch at the constant rate and the last are kept,
+as Alg. 1 is written: validation is recorded in the history but decides nothing.
 Optionally the merged planner is then fine-tuned as an ordinary model (last stage), and
 a kept fine-tune refit on target train and val together (`merge/finetune.py`).
 """
@@ -32,6 +34,8 @@ from immp_core.merge.finetune import (
 )
 from immp_core.merge.registry import MAX_EPOCHS, MAX_LR, MergeMethod, MethodParameter, register
 from immp_core.merge.task_vectors import GRANULARITIES
+
+KEEP_CHOICES = ("best", "last")
 
 
 class LearnedMerge(MergeMethod):
@@ -60,10 +64,19 @@ class LearnedMerge(MergeMethod):
             optional=True,
         ),
         MethodParameter(
+            "keep",
+            "str",
+            "best",
+            "which weights to keep: best = the epoch best on target val (early stopping, the "
+            "rate halved on val plateaus); last = the weights after every epoch at the constant "
+            "rate (Alg. 1 as written; val is recorded, never decides)",
+            choices=KEEP_CHOICES,
+        ),
+        MethodParameter(
             "patience",
             "int",
             5,
-            "epochs without a better validation plan ADE before stopping",
+            "epochs without a better validation plan ADE before stopping (keep=best)",
             minimum=1,
             maximum=MAX_EPOCHS,
         ),
@@ -148,7 +161,8 @@ class LearnedMerge(MergeMethod):
                 count += len(batch)
                 context.progress.advance(loss.detach())
             current = context.val_score(vectors.merge(weights.detach()))
-            scheduler.step(current)
+            if params["keep"] == "best":
+                scheduler.step(current)
             history.append(
                 {
                     "phase": "merge",
@@ -158,7 +172,7 @@ class LearnedMerge(MergeMethod):
                     "lr": optimizer.param_groups[0]["lr"],
                 }
             )
-            if current < best_score:
+            if params["keep"] == "last" or current < best_score:
                 best_score, best_weights, best_epoch, stale = (
                     current,
                     weights.detach().clone(),

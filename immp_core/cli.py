@@ -16,7 +16,16 @@ os.environ.update(default_waits(os.environ))
 
 from immp_core.errors import ImmpError
 
-CORE_VERBS = ("data", "pretrain", "pool", "merge", "experiment", "ranking", "results")
+CORE_VERBS = (
+    "data",
+    "pretrain",
+    "pool",
+    "merge",
+    "experiment",
+    "ranking",
+    "results",
+    "merge-curve",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -24,9 +33,9 @@ def build_parser() -> argparse.ArgumentParser:
     subparsers = parser.add_subparsers(dest="verb", required=True)
     for verb in CORE_VERBS:
         try:
-            module = import_module(f"immp_core.commands.{verb}")
+            module = import_module(f"immp_core.commands.{verb.replace('-', '_')}")
         except ModuleNotFoundError as exc:
-            if exc.name != f"immp_core.commands.{verb}":
+            if exc.name != f"immp_core.commands.{verb.replace('-', '_')}":
                 raise
             continue
         module.register(subparsers)

@@ -124,3 +124,37 @@ def plot_against_constant_velocity(settings: list[Setting], out: Path) -> None:
 
 def plot_sample_plans(test: SampleSet, plans: dict[str, np.ndarray], out: Path, title: str) -> None:
     plot_scenes(test, out, title=title, count=6, seed=0, plans=plans)
+
+
+def plot_merge_curve(payload: dict[str, Any], out: Path, title: str) -> None:
+    """`merge_curve.curve_payload`: per split, the merge's plan ADE against its epochs, the
+    change's agent-clustered standard error as error bars, constant velocity dashed."""
+    points = payload["points"]
+    splits = list(points[0]["scores"])
+    fig, axes = plt.subplots(1, len(splits), figsize=(4.2 * len(splits), 3.8), squeeze=False)
+    epochs = [point["epochs"] for point in points]
+    for axis, split in zip(axes[0], splits, strict=True):
+        scores = [point["scores"][split] for point in points]
+        axis.errorbar(
+            epochs,
+            [s["ade"] for s in scores],
+            yerr=[s["change_standard_error"] for s in scores],
+            marker="o",
+            capsize=3,
+            label="IMMP merge (keep=last)",
+        )
+        axis.axhline(
+            payload["constant_velocity_ade"][split],
+            color="tab:red",
+            linestyle="--",
+            linewidth=1,
+            label="constant velocity",
+        )
+        axis.set_title(f"target {split}")
+        axis.set_xlabel("merge-weight epochs (0: uniform = Averaging)")
+        axis.set_ylabel("plan ADE (m)")
+    axes[0][0].legend(fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)

@@ -118,3 +118,40 @@ def test_reports_give_the_pool_interval_the_backbone_used(tmp_path: Path) -> Non
     write_reports(result, tmp_path, command="immp experiment", wall_seconds=1)
     assert "interval=1 (dtpp's; the budget's 2)" in (tmp_path / "results.md").read_text()
     assert json.loads((tmp_path / "results.json").read_text())["pool_interval"] == 1
+
+
+def test_results_md_says_what_each_seed_chose_on_val(tmp_path: Path) -> None:
+    result = _result()
+    metrics = {"ade": 0.6, "fde": 1.2, "cr": 0.01, "mr": 0.5, "jerk": 0.1}
+    for seed, kept in ((0, True), (1, False)):
+        finetune = {
+            "val_ade": 0.5,
+            "lr": 3e-4,
+            "kept": kept,
+            "refit_epochs": 4 if kept else 0,
+            "val_gain": 0.0123 if kept else 0.0004,
+            "val_gain_standard_error": 0.0051 if kept else None,
+        }
+        result.runs.append(
+            MethodRun(
+                "immp_finetune",
+                "IMMP + Finetune",
+                seed,
+                metrics,
+                1,
+                1.0,
+                None,
+                {"finetune": finetune},
+            )
+        )
+    result.runs[0].choices = {"best_epoch": 7, "val_ade": 0.51}
+    write_reports(result, tmp_path, command="immp experiment", wall_seconds=1.0)
+    text = (tmp_path / "results.md").read_text()
+    assert "- IMMP: seed 0: weights of epoch 7\n" in text
+    assert (
+        "- IMMP + Finetune: seed 0: fine-tune kept at lr 0.0003 (val gain +0.0123 ± 0.0051 m); "
+        "seed 1: fine-tune not kept (val gain +0.0004 m)\n"
+    ) in text
+    assert "Ensemble-AVG:" not in text
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert saved["runs"][-1]["choices"]["finetune"]["kept"] is False

@@ -5,6 +5,7 @@ scores beside IMMP's weights (Fig. 3) are target val ones."""
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -54,9 +55,17 @@ def pool_dir(
     return out
 
 
-def test_no_method_reads_the_test_split_and_immp_learns_on_train(
-    pool_dir: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
+@dataclass
+class SeedRun:
+    """One seed of every method on a tiny pool, the test split sealed."""
+
+    splits: dict[str, Any]
+    merges: list[tuple[str, Any, Any]]  # (method, target train, target val) per merge
+    records: list[tuple[str, Any, dict[str, Any] | None]]  # (key, model, choices) per row
+
+
+@pytest.fixture(scope="module")
+def seed_run(pool_dir: Path) -> SeedRun:
     generator = np.random.default_rng(0)
     train, val = load_split("thor", "train"), load_split("thor", "val")
     splits = {
@@ -64,7 +73,7 @@ def test_no_method_reads_the_test_split_and_immp_learns_on_train(
         "val": val.subset(np.sort(generator.choice(len(val), 32, replace=False))),
         "test": SealedSplit(),
     }
-    merges: list[tuple[str, Any, Any]] = []
+    run = SeedRun(splits, [], [])
 
     def watched_merge(
         method: str,
@@ -75,27 +84,66 @@ def test_no_method_reads_the_test_split_and_immp_learns_on_train(
         *args: Any,
         **kwargs: Any,
     ) -> Any:
-        merges.append((method, target_train, target_val))
+        run.merges.append((method, target_train, target_val))
         return run_merge(method, theta0, members, target_train, target_val, *args, **kwargs)
 
-    monkeypatch.setattr(runner, "run_merge", watched_merge)
-    recorded: list[str] = []
+    def record(
+        key: str,
+        label: str,
+        seed: int,
+        model: Any,
+        cost: int,
+        started: float,
+        weights: Any = None,
+        choices: dict[str, Any] | None = None,
+    ) -> None:
+        run.records.append((key, model, choices))
+
     pool = load_pool(pool_dir)
     best = load_pool(pool_dir, selections=["best_ade"]).last_stage_members()
-    _run_seed(
-        0,
-        runner.SeedPool(0, pool, best, {}),
-        splits,
-        [SOURCE],
-        TINY,
-        ["module"],
-        torch.device("cpu"),
-        lambda key, *rest, **kwargs: recorded.append(key),
-    )
-    assert recorded == [key for key, _ in METHODS]
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(runner, "run_merge", watched_merge)
+        _run_seed(
+            0,
+            runner.SeedPool(0, pool, best, {}),
+            splits,
+            [SOURCE],
+            TINY,
+            ["module"],
+            torch.device("cpu"),
+            record,
+        )
+    return run
+
+
+def test_no_method_reads_the_test_split_and_immp_learns_on_train(seed_run: SeedRun) -> None:
+    assert [key for key, _, _ in seed_run.records] == [key for key, _ in METHODS]
+    merges = seed_run.merges
     assert [method for method, _, _ in merges] == ["average", "task_arithmetic", "ties", "immp"]
     for _, target_train, target_val in merges:
-        assert target_train is splits["train"] and target_val is splits["val"]
+        assert target_train is seed_run.splits["train"] and target_val is seed_run.splits["val"]
+
+
+def test_every_row_that_chooses_on_val_records_its_choice(seed_run: SeedRun) -> None:
+    rows = {key: (model, choices) for key, model, choices in seed_run.records}
+    for key in ("constant_velocity", "target_only", "ensemble_avg"):
+        assert rows[key][1] is None, key
+    assert rows["average"][1]["lambda"] == 1.0  # Averaging is the one-lambda closed form
+    assert rows["task_arithmetic"][1]["lambda"] >= 0
+    assert rows["immp"][1]["best_epoch"] in (0, 1)
+    for tuned, start in (("immp_finetune", "immp"), ("domain_adaptation", "domain_generalization")):
+        finetune = rows[tuned][1]["finetune"]
+        assert finetune["lr"] > 0 and finetune["refit_epochs"] >= 0
+        # A fine-tune not kept serves its start as it was; a kept one serves other tensors.
+        same = all(
+            torch.equal(a, b)
+            for a, b in zip(
+                rows[tuned][0].state_dict().values(),
+                rows[start][0].state_dict().values(),
+                strict=True,
+            )
+        )
+        assert same is not finetune["kept"], tuned
 
 
 def test_zero_shot_source_ade_is_measured_on_target_val(pool_dir: Path) -> None:

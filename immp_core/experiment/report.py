@@ -100,6 +100,34 @@ def ranking_lines(rankings: list[dict[str, Any]], val_ade: Mapping[str, float]) 
     return lines
 
 
+def choice_lines(runs: Sequence[MethodRun]) -> list[str]:
+    """Per row that chooses on target val, what it chose on each seed, in run order."""
+    chosen: dict[str, list[str]] = {}
+    for run in runs:
+        if run.choices:
+            chosen.setdefault(run.label, []).append(f"seed {run.seed}: {_choice_text(run.choices)}")
+    if not chosen:
+        return []
+    lines = ["Chosen on target val:", ""]
+    lines += [f"- {label}: {'; '.join(seeds)}" for label, seeds in chosen.items()]
+    return [*lines, ""]
+
+
+def _choice_text(choices: Mapping[str, Any]) -> str:
+    parts = []
+    if "best_epoch" in choices:
+        parts.append(f"weights of epoch {choices['best_epoch']}")
+    if "lambda" in choices:
+        parts.append(f"lambda {choices['lambda']:g}")
+    finetune = choices.get("finetune")
+    if finetune is not None:
+        error = finetune["val_gain_standard_error"]
+        noise = "" if error is None else f" ± {error:.4f}"
+        verdict = f"kept at lr {finetune['lr']:g}" if finetune["kept"] else "not kept"
+        parts.append(f"fine-tune {verdict} (val gain {finetune['val_gain']:+.4f}{noise} m)")
+    return ", ".join(parts) or "-"
+
+
 def _budget_text(result: ExperimentResult) -> str:
     """The budget as run: `interval` is the one the pool kept (`Budget.pool_interval`)."""
     fields = asdict(result.budget)
@@ -200,6 +228,7 @@ def write_reports(
         CR_NOTE,
         "",
         *ranking_lines(rankings, result.source_val_ade),
+        *choice_lines(result.runs),
         f"Command: `{command}`",
         "",
         f"Wall time: {wall_seconds / 60:.1f} min (pool building {result.pool_seconds / 60:.1f} "

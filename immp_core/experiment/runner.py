@@ -64,6 +64,9 @@ class MethodRun:
     cost: int
     seconds: float
     weights: dict[str, dict[str, float]] | None = None
+    # What the row chose on target val (IMMP's epoch, a fine-tune's rate and whether it was
+    # kept, a lambda); None for rows that choose nothing there.
+    choices: dict[str, Any] | None = None
 
 
 @dataclass
@@ -221,11 +224,11 @@ def run_experiment(
         cost: int,
         started: float,
         weights: dict[str, dict[str, float]] | None = None,
+        choices: dict[str, Any] | None = None,
     ) -> None:
         metrics = evaluate(model, splits["test"], device=target_device)
-        result.runs.append(
-            MethodRun(key, label, seed, metrics, cost, time.perf_counter() - started, weights)
-        )
+        seconds = time.perf_counter() - started
+        result.runs.append(MethodRun(key, label, seed, metrics, cost, seconds, weights, choices))
         print(
             f"[{target}/{architecture} seed {seed}] {label:<28} ADE {metrics['ade']:.4f} "
             f"FDE {metrics['fde']:.4f} CR {metrics['cr']:.2e} MR {metrics['mr']:.3f}",
@@ -277,10 +280,18 @@ def _run_seed(
     )
     record("domain_generalization", "Domain Generalization", seed, generalized, 1, started)
     started = now()
-    adapted = training_baselines.finetuned_on_target(
+    adapted, choice = training_baselines.finetuned_on_target(
         generalized, train, val, seed=seed, budget=budget, device=device
     )
-    record("domain_adaptation", "Domain Adaptation", seed, adapted, 1, started)
+    record(
+        "domain_adaptation",
+        "Domain Adaptation",
+        seed,
+        adapted,
+        1,
+        started,
+        choices={"finetune": choice.summary()},
+    )
     started = now()
     alone = training_baselines.target_only(
         pool.theta0, train, val, seed=seed, budget=budget, device=device
@@ -303,7 +314,8 @@ def _run_seed(
         started = now()
         params = {**budget.merge_params(method, pool.theta0.architecture), **common}
         merged = run_merge(method, pool.theta0, pool.members, train, val, params, device=device)
-        record(method, label, seed, _model_with(pool, merged.state), 1, started)
+        chosen = merged.lineage["selected"] or None
+        record(method, label, seed, _model_with(pool, merged.state), 1, started, choices=chosen)
 
     for granularity in granularities:
         started = now()
@@ -332,14 +344,23 @@ def _run_seed(
             1,
             started,
             merged.weights,
+            merged.lineage["selected"],
         )
         if granularity != "module":
             continue
         started = now()
-        model = training_baselines.finetuned_on_target(
+        model, choice = training_baselines.finetuned_on_target(
             model, train, val, seed=seed, budget=budget, device=device
         )
-        record("immp_finetune", "IMMP + Finetune", seed, model, 1, started)
+        record(
+            "immp_finetune",
+            "IMMP + Finetune",
+            seed,
+            model,
+            1,
+            started,
+            choices={"finetune": choice.summary()},
+        )
 
 
 def _model_with(pool: Pool, state: dict[str, torch.Tensor]) -> Planner:

@@ -36,7 +36,7 @@ from immp_core.data.domains import load_split
 from immp_core.data.samples import SampleSet, concat
 from immp_core.epoch_draws import EpochDraws
 from immp_core.experiment.budget import POOL_SEED, Budget
-from immp_core.merge.finetune import finetune_choosing_rate
+from immp_core.merge.finetune import FinetuneChoice, finetune_choosing_rate
 from immp_core.models.base import Planner
 from immp_core.models.registry import architecture_class
 from immp_core.pool import load_pool
@@ -210,11 +210,12 @@ def finetuned_on_target(
     seed: int,
     budget: Budget,
     device: torch.device,
-) -> Planner:
-    """A copy of `start` fine-tuned on the target (Domain Adaptation, IMMP + Finetune)."""
+) -> tuple[Planner, FinetuneChoice]:
+    """A copy of `start` fine-tuned on the target (Domain Adaptation, IMMP + Finetune), and
+    what the fine-tune chose on target val."""
     adapted = type(start)(start.config)
     adapted.load_state_dict(start.state_dict())
-    finetune_choosing_rate(
+    choice = finetune_choosing_rate(
         adapted,
         train,
         val,
@@ -226,4 +227,4 @@ def finetuned_on_target(
         seed=seed,
         device=device,
     )
-    return adapted
+    return adapted, choice

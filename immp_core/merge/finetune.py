@@ -17,6 +17,7 @@ next, and a held-out split is too dear to leave unused once it has made its choi
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -285,6 +286,19 @@ class FinetuneChoice:
     val_gain: float  # the best run's val plan ADE gain over the start, metres
     val_gain_standard_error: float  # agent-clustered
     refit_epochs: int  # epochs of the refit on train and val; 0: none ran
+
+    def summary(self) -> dict[str, Any]:
+        """The choice as JSON: rate, kept, val ADE and gain with its error, refit epochs."""
+        error = self.val_gain_standard_error
+        return {
+            "val_ade": self.val_ade,
+            "lr": self.rate,
+            "kept": self.kept,
+            "refit_epochs": self.refit_epochs,
+            "val_gain": self.val_gain,
+            # None where val holds too few agents to measure its noise (JSON has no inf).
+            "val_gain_standard_error": None if math.isinf(error) else error,
+        }
 
 
 def finetune_choosing_rate(

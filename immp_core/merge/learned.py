@@ -18,7 +18,6 @@ a kept fine-tune refit on target train and val together (`merge/finetune.py`).
 from __future__ import annotations
 
 import copy
-import math
 from typing import Any
 
 import torch
@@ -209,14 +208,7 @@ class LearnedMerge(MergeMethod):
             )
             history.extend(choice.history)
             parameters = {name: p.detach() for name, p in model.named_parameters()}
-            selected["finetune_val_ade"] = choice.val_ade
-            selected["finetune_lr"] = choice.rate
-            selected["finetune_kept"] = choice.kept
-            selected["finetune_refit_epochs"] = choice.refit_epochs
-            selected["finetune_val_gain"] = choice.val_gain
-            # None where val holds too few agents to measure its noise (JSON has no inf).
-            error = choice.val_gain_standard_error
-            selected["finetune_val_gain_standard_error"] = None if math.isinf(error) else error
+            selected.update({f"finetune_{key}": value for key, value in choice.summary().items()})
         report = {
             label: {group: float(best_weights[i, j]) for j, group in enumerate(vectors.groups)}
             for i, label in enumerate(context.labels)

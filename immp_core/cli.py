@@ -32,10 +32,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="immp", description="Interaction-Merged Motion Planning")
     subparsers = parser.add_subparsers(dest="verb", required=True)
     for verb in CORE_VERBS:
+        name = f"immp_core.commands.{verb.replace('-', '_')}"
         try:
-            module = import_module(f"immp_core.commands.{verb.replace('-', '_')}")
+            module = import_module(name)
         except ModuleNotFoundError as exc:
-            if exc.name != f"immp_core.commands.{verb.replace('-', '_')}":
+            if exc.name != name:
                 raise
             continue
         module.register(subparsers)

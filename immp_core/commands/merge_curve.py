@@ -50,12 +50,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def curve(args: argparse.Namespace) -> int:
-    try:
-        epochs = [int(value) for value in args.epochs.split(",")]
-    except ValueError:
-        raise InvalidParameterError(
-            f"--epochs: {args.epochs!r} is not a comma-separated list of integers"
-        ) from None
+    epochs = _epoch_counts(args.epochs)
     budget = Budget(merge_lr=args.merge_lr)
     pool = merge_pool(args.pool_dir, sources_for(args.target), budget)
     if not pool.members:
@@ -103,3 +98,16 @@ def curve(args: argparse.Namespace) -> int:
     )
     print(f"wrote {args.out / 'merge_curve.json'} and merge_curve.png")
     return 0
+
+
+def _epoch_counts(text: str) -> list[int]:
+    """`--epochs` as integers of at least 0, or an error naming the flag."""
+    try:
+        counts = [int(value) for value in text.split(",")]
+    except ValueError:
+        counts = [-1]
+    if min(counts) < 0:
+        raise InvalidParameterError(
+            f"--epochs: {text!r} is not a comma-separated list of integers of at least 0"
+        )
+    return counts

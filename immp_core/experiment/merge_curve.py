@@ -24,7 +24,6 @@ import torch
 
 from immp_core.baselines.constant_velocity import constant_velocity_plan
 from immp_core.data.samples import SampleSet
-from immp_core.errors import InvalidParameterError
 from immp_core.evaluate import evaluate
 from immp_core.experiment.budget import Budget
 from immp_core.merge import run_merge
@@ -65,8 +64,7 @@ def merge_curve(
     every split of `splits` (train, val, test). The merge learns on train and val as any
     IMMP merge does (weights on train; val only recorded here); no fine-tune."""
     wanted = sorted(set(epochs) | {0})
-    if wanted[0] < 0:
-        raise InvalidParameterError(f"--epochs: {wanted[0]} is negative")
+    clusters = {name: agent_clusters(splits[name]) for name in SPLITS}
     architecture = pool.theta0.architecture
     base = {
         **budget.merge_params("immp", architecture),
@@ -88,7 +86,6 @@ def merge_curve(
         )
         model = pool.theta0.build_model().to(device)
         model.load_state_dict(merged.state)
-        model.eval()
         scores = {}
         for name in SPLITS:
             errors = _errors(model, splits[name], device)
@@ -97,7 +94,7 @@ def merge_curve(
             scores[name] = SplitScore(
                 float(errors.mean()),
                 float(change.mean()),
-                clustered_standard_error(change, agent_clusters(splits[name])),
+                clustered_standard_error(change, clusters[name]),
             )
         point = CurvePoint(count, scores)
         points.append(point)

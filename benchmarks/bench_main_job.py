@@ -11,6 +11,7 @@ the merge before its fine-tune, constant velocity and the pool's best member on 
     .venv/bin/python benchmarks/bench_main_job.py --pool-out DIR   # build, keep, judge
     .venv/bin/python benchmarks/bench_main_job.py --pool DIR       # a pool built before
     .venv/bin/python benchmarks/bench_main_job.py --pool DIR --no-refit  # finetune_refit: false
+    .venv/bin/python benchmarks/bench_main_job.py --pool DIR --param finetune_blend=0.5
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench_new_site import report
+from bench_new_site import add_job_parameters, job_parameters, report
 from served import served
 
 from service.bootstrap import build_default_pool
@@ -33,9 +34,7 @@ def main() -> None:
     parser.add_argument(
         "--pool-out", type=Path, help="build the default pool here and keep it (default: temp)"
     )
-    parser.add_argument(
-        "--no-refit", action="store_true", help="the job serves the fine-tune val chose, not refit"
-    )
+    add_job_parameters(parser)
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         pool_dir = args.pool
@@ -56,7 +55,7 @@ def main() -> None:
                 "architecture": architecture,
                 "target_dataset_id": dataset["id"],
                 "pool_filter": {"domains": domains},
-                **({"params": {"finetune_refit": False}} if args.no_refit else {}),
+                **job_parameters(args),
             }
             start = time.perf_counter()
             job = zoo.watch_job(zoo.submit_job(**body)["id"])

@@ -10,7 +10,8 @@ in its own world frame (a coordinate and a frame offset) and with points missing
 Printed: the job's target-test figures (the later 20 % of the recording in time) for the
 merged planner, constant velocity and the pool's best member chosen on target val, and
 the merged ADE relative to each (the bar: at least 5 % below constant velocity).
-`--no-refit` sets the one non-default parameter `finetune_refit: false`, to compare.
+`--no-refit` sets the one non-default parameter `finetune_refit: false`, to compare;
+`--param NAME=JSON` sets any other method parameter of the job.
 
     .venv/bin/python benchmarks/bench_new_site.py --site zara2 --epochs 1 --epoch-samples 300 \
         --fraction 0.35                                                # a smoke test
@@ -20,6 +21,7 @@ the merged ADE relative to each (the bar: at least 5 % below constant velocity).
 from __future__ import annotations
 
 import argparse
+import json
 import subprocess
 import sys
 import tempfile
@@ -83,9 +85,7 @@ def main() -> None:
         "--fraction", type=float, default=1.0, help="upload the first part of the recording"
     )
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument(
-        "--no-refit", action="store_true", help="the job serves the fine-tune val chose, not refit"
-    )
+    add_job_parameters(parser)
     args = parser.parse_args()
 
     sources = sources_for(args.site)
@@ -107,7 +107,7 @@ def main() -> None:
                 "architecture": args.arch,
                 "target_dataset_id": dataset["id"],
                 "pool_filter": {"domains": sources},
-                **({"params": {"finetune_refit": False}} if args.no_refit else {}),
+                **job_parameters(args),
             }
             start = time.perf_counter()
             job = zoo.watch_job(zoo.submit_job(**body)["id"])
@@ -118,6 +118,34 @@ def main() -> None:
                 f"{params['finetune_epochs']} fine-tune) in {time.perf_counter() - start:.0f} s"
             )
             report(job["metrics"])
+
+
+def add_job_parameters(parser: argparse.ArgumentParser) -> None:
+    """`--no-refit` and `--param NAME=JSON`: the job's method parameters off the defaults."""
+    parser.add_argument(
+        "--no-refit", action="store_true", help="the job serves the fine-tune val chose, not refit"
+    )
+    parser.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="NAME=JSON",
+        help="a method parameter of the job, e.g. finetune_blend=0.5 (repeatable)",
+    )
+
+
+def job_parameters(args: argparse.Namespace) -> dict:
+    """The job body's `params` from `--no-refit` and `--param`, or nothing (the defaults)."""
+    params = {"finetune_refit": False} if args.no_refit else {}
+    for item in args.param:
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--param: expected NAME=JSON, got {item!r}")
+        try:
+            params[name] = json.loads(value)
+        except json.JSONDecodeError as error:
+            raise SystemExit(f"--param {name}: not JSON ({error})") from None
+    return {"params": params} if params else {}
 
 
 def report(metrics: dict) -> None:

@@ -492,3 +492,26 @@ def test_keep_last_trains_every_epoch_at_its_rate_whatever_val_says(
     assert last.state.keys() == improving.state.keys()
     for name, tensor in last.state.items():
         assert torch.equal(tensor, improving.state[name]), name
+
+
+def test_finetune_blend_serves_the_point_between_merge_and_finetune(
+    theta0, pool, splits: Splits, monkeypatch: pytest.MonkeyPatch
+):
+    # Every fine-tune that gains is kept, so there is a change to blend.
+    monkeypatch.setattr(significance, "SIGNIFICANT_STANDARD_ERRORS", 0.0)
+    params = {"epochs": 1, "finetune_epochs": 2, "lr": 0.05, "batch_size": 32}
+    tuned = run_merge("immp", theta0, pool, *splits, params)
+    assert tuned.lineage["selected"]["finetune_kept"]
+    blended = run_merge("immp", theta0, pool, *splits, {**params, "finetune_blend": 0.25})
+    before = tuned.state_before_finetune
+    assert before is not None and blended.state_before_finetune is not None
+    moved = 0
+    for name, tensor in blended.state.items():
+        assert torch.equal(blended.state_before_finetune[name], before[name]), name
+        expected = before[name] + 0.25 * (tuned.state[name] - before[name])
+        torch.testing.assert_close(tensor, expected, rtol=0, atol=1e-6)
+        moved += not torch.equal(tuned.state[name], before[name])
+    assert moved > 0  # the fine-tune changed tensors, so the blend is not trivially the merge
+    none = run_merge("immp", theta0, pool, *splits, {**params, "finetune_blend": 0.0})
+    for name, tensor in none.state.items():
+        assert torch.equal(tensor, before[name]), name

@@ -81,6 +81,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "1e-3, 3e-4, 1e-4 from the same start, the best on target val kept)",
     )
     parser.add_argument(
+        "--finetune-blend",
+        type=float,
+        default=defaults.finetune_blend,
+        help="share of a kept fine-tune's change served, IMMP + Finetune and Domain Adaptation "
+        "alike (1: the fine-tune; 0.5: the midpoint of its start and the fine-tune, WiSE-FT)",
+    )
+    parser.add_argument(
         "--imitation-loss",
         choices=sorted(IMITATION_LOSSES),
         default="displacement",
@@ -110,11 +117,15 @@ def experiment(args: argparse.Namespace) -> int:
         merge_lr=args.merge_lr,
         merge_keep=args.merge_keep,
         finetune_lr=args.finetune_lr,
+        finetune_blend=args.finetune_blend,
         pool=args.pool,
         forecaster_pool=args.forecaster_pool,
     )
     if args.seeds < 1:
         print("immp: error: --seeds must be at least 1", file=sys.stderr)
+        return 2
+    if not 0.0 <= args.finetune_blend <= 1.0:
+        print("immp: error: --finetune-blend must lie in [0, 1]", file=sys.stderr)
         return 2
     granularities = ["module", *[g for g in (args.granularity or []) if g != "module"]]
     command = "immp " + shlex.join(sys.argv[1:])

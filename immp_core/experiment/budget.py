@@ -48,6 +48,8 @@ class Budget:
     finetune_lr: float | None = None
     # A kept fine-tune runs again on target train + val at val's choices (merge/finetune.py).
     finetune_refit: bool = True
+    # The share of a kept fine-tune's change that is served (merge/finetune.py, WiSE-FT).
+    finetune_blend: float = 1.0
     # Target only's run replayed from theta_0 on target train + val, up to the epoch val
     # chose (experiment/training_baselines.py): every row that trains on the target
     # then serves what it learned from train and val alike.
@@ -74,6 +76,7 @@ class Budget:
                 finetune_epochs=self.finetune_epochs,
                 finetune_lr=self.finetune_lr,
                 finetune_refit=self.finetune_refit,
+                finetune_blend=self.finetune_blend,
             )
         return params
 

@@ -223,6 +223,7 @@ def finetuned_on_target(
         lr=budget.finetune_lr,
         patience=budget.patience,
         refit=budget.finetune_refit,
+        blend=budget.finetune_blend,
         batch_size=budget.batch_size,
         seed=seed,
         device=device,

@@ -13,6 +13,11 @@ and learning-rate schedule, for the number of epochs val chose, from the same st
 train and val together. Val holds the windows recorded closest to the ones the planner will meet
 next, and a held-out split is too dear to leave unused once it has made its choices
 (README, "The fine-tune's refit").
+
+A kept fine-tune may be served part way (`blend`): its start moved by that share of the
+fine-tune's change, a weight-space ensemble of the start and the fine-tune (WiSE-FT,
+Wortsman et al., CVPR 2022), which guards against a fine-tune that val favours and the
+later windows do not.
 """
 
 from __future__ import annotations
@@ -286,6 +291,7 @@ class FinetuneChoice:
     val_gain: float  # the best run's val plan ADE gain over the start, metres
     val_gain_standard_error: float  # agent-clustered
     refit_epochs: int  # epochs of the refit on train and val; 0: none ran
+    blend: float  # the share of a kept fine-tune's change that was served
 
     def summary(self) -> dict[str, Any]:
         """The choice as JSON: rate, kept, val ADE and gain with its error, refit epochs."""
@@ -295,6 +301,7 @@ class FinetuneChoice:
             "lr": self.rate,
             "kept": self.kept,
             "refit_epochs": self.refit_epochs,
+            "blend": self.blend,
             "val_gain": self.val_gain,
             # None where val holds too few agents to measure its noise (JSON has no inf).
             "val_gain_standard_error": None if math.isinf(error) else error,
@@ -310,6 +317,7 @@ def finetune_choosing_rate(
     lr: float | None,
     patience: int,
     refit: bool,
+    blend: float = 1.0,
     batch_size: int = 128,
     max_neighbors: int | None = None,
     seed: int = 0,
@@ -321,7 +329,8 @@ def finetune_choosing_rate(
     significant (`significant_gain`: at least its agent-clustered standard error),
     else `model` is left at its start. With `refit`, a kept fine-tune is then run again
     from the start on train and val together (`refit_on_train_and_val`, `refit_schedule`)
-    and `model` ends at that state.
+    and `model` ends at that state. A kept fine-tune is served at `blend` of the way from
+    the start to that state (1: the fine-tune itself).
 
     Progress counts `finetune_units`; work that does not run is counted as done.
     """
@@ -393,6 +402,16 @@ def finetune_choosing_rate(
             forecasts=forecasts,
         )
         history.extend({**entry, "start_lr": best[1]} for entry in refit_run)
+    if kept and blend != 1.0:
+        tuned = model.state_dict()
+        model.load_state_dict(
+            {
+                name: torch.lerp(start[name], tensor, blend)
+                if tensor.is_floating_point()
+                else tensor
+                for name, tensor in tuned.items()
+            }
+        )
     if progress is not None:
         progress.skip_to(
             first_unit
@@ -400,4 +419,6 @@ def finetune_choosing_rate(
                 len(train), len(val), epochs=epochs, rates=len(rates), batch_size=batch_size
             )
         )
-    return FinetuneChoice(history, best[1], kept, best[0], gain, standard_error, len(schedule))
+    return FinetuneChoice(
+        history, best[1], kept, best[0], gain, standard_error, len(schedule), blend
+    )

@@ -104,6 +104,15 @@ class LearnedMerge(MergeMethod):
             "refit a kept fine-tune on target train and val together, at the rate and for "
             "the epochs val chose (false: serve the fine-tuned state val chose)",
         ),
+        MethodParameter(
+            "finetune_blend",
+            "float",
+            1.0,
+            "share of a kept fine-tune's change that is served: 1 serves the fine-tune, 0.5 "
+            "the midpoint of the merge and the fine-tune in weight space (WiSE-FT)",
+            minimum=0.0,
+            maximum=1.0,
+        ),
     )
 
     def run(self, context: MergeContext, params: dict[str, Any]) -> MethodOutput:
@@ -200,6 +209,7 @@ class LearnedMerge(MergeMethod):
                 lr=params["finetune_lr"],
                 patience=params["patience"],
                 refit=params["finetune_refit"],
+                blend=params["finetune_blend"],
                 batch_size=context.batch_size,
                 max_neighbors=context.max_neighbors,
                 seed=context.seed,

@@ -367,6 +367,8 @@ def finetune_decision(result: MergeResult) -> dict[str, Any]:
             # The held-out val ADE of the state val chose, before any refit saw val.
             "val_ade": selected["finetune_val_ade"],
             "refit_epochs": selected["finetune_refit_epochs"],
+            # The share of a kept fine-tune's change that the served model carries.
+            "blend": selected["finetune_blend"],
         }
     }
 

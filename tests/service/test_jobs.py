@@ -403,6 +403,7 @@ def check_evaluation(metrics: dict, pool: dict, tiny_models, merged: Checkpoint)
         "val_gain_standard_error",
         "val_ade",
         "refit_epochs",
+        "blend",
     }
     val = metrics["target_val"]
     before = val["merged_before_finetune"]["ade"]

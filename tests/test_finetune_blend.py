@@ -1,16 +1,20 @@
-"""A kept fine-tune served part way: Domain Adaptation's fine-tune through the budget."""
+"""A fine-tune served part way: the share chosen on val, and Domain Adaptation's through
+the budget."""
 
 from __future__ import annotations
 
 from dataclasses import replace
 
+import numpy as np
 import pytest
 import torch
 
 from immp_core.data.samples import SampleSet
 from immp_core.experiment.budget import Budget
 from immp_core.experiment.training_baselines import finetuned_on_target
+from immp_core.merge import finetune as finetune_module
 from immp_core.merge import significance
+from immp_core.merge.finetune import finetune_choosing_rate
 from immp_core.pretrain import initial_checkpoint
 
 
@@ -51,3 +55,78 @@ def test_a_dropped_fine_tune_serves_its_start_whatever_the_blend(splits, monkeyp
     assert not kept
     for name, tensor in served.items():
         assert torch.equal(tensor, start[name]), name
+
+
+def fresh_model() -> torch.nn.Module:
+    return initial_checkpoint("dipp", {"hidden": 8}, seed=0).build_model()
+
+
+def choose(splits, blend: float | None, refit: bool = False):
+    model = fresh_model()
+    choice = finetune_choosing_rate(
+        model, *splits, epochs=2, lr=1e-3, patience=2, refit=refit, blend=blend, batch_size=32
+    )
+    return {k: v.detach().clone() for k, v in model.state_dict().items()}, choice
+
+
+def distance(state: dict[str, torch.Tensor], to: dict[str, torch.Tensor]) -> float:
+    return sum(
+        float((state[name] - to[name]).square().sum())
+        for name in to
+        if to[name].is_floating_point()
+    )
+
+
+def val_errors_near(monkeypatch, target: dict[str, torch.Tensor]) -> None:
+    """The choice's val errors (the runs choose their epochs on the real val ADE): the nearer
+    the state to `target`, the lower; above any real ADE, so each run keeps its best epoch."""
+
+    def errors(model, samples, **_):
+        return np.full(len(samples), 10.0 + distance(model.state_dict(), target))
+
+    monkeypatch.setattr(finetune_module, "plan_errors", errors)
+
+
+def test_val_chooses_the_share_of_the_fine_tune_to_serve(splits, monkeypatch):
+    monkeypatch.setattr(significance, "SIGNIFICANT_STANDARD_ERRORS", 0.0)
+    start = fresh_model().state_dict()
+    tuned, _ = choose(splits, blend=1.0)
+    refit, _ = choose(splits, blend=1.0, refit=True)
+    midpoint = {name: (start[name] + tuned[name]) / 2 for name in start}
+    assert distance(tuned, start) > 0
+    # Val best at the midpoint: the midpoint is judged, kept and served.
+    val_errors_near(monkeypatch, midpoint)
+    served, choice = choose(splits, blend=None)
+    assert choice.kept and choice.blend == 0.5
+    assert choice.blend_val_ades[0.5] < choice.blend_val_ades[1.0]
+    assert choice.val_ade == choice.blend_val_ades[0.5]
+    for name, tensor in served.items():
+        torch.testing.assert_close(tensor, midpoint[name], rtol=0, atol=1e-6)
+    # With the refit, the refit state is served at the share val chose.
+    served, choice = choose(splits, blend=None, refit=True)
+    assert choice.blend == 0.5 and choice.refit_epochs > 0
+    for name, tensor in served.items():
+        halfway = (start[name] + refit[name]) / 2
+        torch.testing.assert_close(tensor, halfway, rtol=0, atol=1e-6)
+    # Val best at the fine-tune itself: the whole fine-tune is served.
+    val_errors_near(monkeypatch, tuned)
+    served, choice = choose(splits, blend=None)
+    assert choice.kept and choice.blend == 1.0
+    for name, tensor in served.items():
+        assert torch.equal(tensor, tuned[name]), name
+
+
+def test_a_tie_on_val_serves_the_whole_fine_tune(splits, monkeypatch):
+    start = fresh_model().state_dict()
+
+    def errors(model, samples, **_):
+        at_start = distance(model.state_dict(), start) == 0
+        return np.full(len(samples), 20.0 if at_start else 10.0)
+
+    monkeypatch.setattr(finetune_module, "plan_errors", errors)
+    tuned, _ = choose(splits, blend=1.0)
+    served, choice = choose(splits, blend=None)
+    assert choice.kept and choice.blend == 1.0
+    assert choice.blend_val_ades == {1.0: 10.0, 0.5: 10.0}
+    for name, tensor in served.items():
+        assert torch.equal(tensor, tuned[name]), name

@@ -14,10 +14,11 @@ train and val together. Val holds the windows recorded closest to the ones the p
 next, and a held-out split is too dear to leave unused once it has made its choices
 (README, "The fine-tune's refit").
 
-A kept fine-tune may be served part way (`blend`): its start moved by that share of the
+A fine-tune may be served part way (its blend): its start moved by a share of the
 fine-tune's change, a weight-space ensemble of the start and the fine-tune (WiSE-FT,
-Wortsman et al., CVPR 2022), which guards against a fine-tune that val favours and the
-later windows do not.
+Wortsman et al., CVPR 2022). By default the share is chosen on target val from
+`FINETUNE_BLENDS`, ties going to the whole fine-tune, before the acceptance rule judges
+the chosen state; the refit is then served at that share.
 """
 
 from __future__ import annotations
@@ -41,6 +42,8 @@ PLATEAU_PATIENCE = 2
 PLATEAU_FACTOR = 0.5
 # The rates tried from the same start when none is given, largest first.
 FINETUNE_LRS = (1e-3, 3e-4, 1e-4)
+# The shares of the fine-tune's change tried on target val, the whole fine-tune first.
+FINETUNE_BLENDS = (1.0, 0.5)
 
 
 def _train_epoch(
@@ -287,11 +290,12 @@ class FinetuneChoice:
     history: list[dict[str, Any]]
     rate: float
     kept: bool
-    val_ade: float  # the best run's best val plan ADE, held out (measured before any refit)
-    val_gain: float  # the best run's val plan ADE gain over the start, metres
+    val_ade: float  # the chosen state's val plan ADE, held out (measured before any refit)
+    val_gain: float  # the chosen state's val plan ADE gain over the start, metres
     val_gain_standard_error: float  # agent-clustered
     refit_epochs: int  # epochs of the refit on train and val; 0: none ran
-    blend: float  # the share of a kept fine-tune's change that was served
+    blend: float  # the share of the best run's change in the chosen state
+    blend_val_ades: dict[float, float]  # val plan ADE of each share tried
 
     def summary(self) -> dict[str, Any]:
         """The choice as JSON: rate, kept, val ADE and gain with its error, refit epochs."""
@@ -302,6 +306,7 @@ class FinetuneChoice:
             "kept": self.kept,
             "refit_epochs": self.refit_epochs,
             "blend": self.blend,
+            "blend_val_ades": [[share, ade] for share, ade in self.blend_val_ades.items()],
             "val_gain": self.val_gain,
             # None where val holds too few agents to measure its noise (JSON has no inf).
             "val_gain_standard_error": None if math.isinf(error) else error,
@@ -317,7 +322,7 @@ def finetune_choosing_rate(
     lr: float | None,
     patience: int,
     refit: bool,
-    blend: float = 1.0,
+    blend: float | None = None,
     batch_size: int = 128,
     max_neighbors: int | None = None,
     seed: int = 0,
@@ -329,8 +334,9 @@ def finetune_choosing_rate(
     significant (`significant_gain`: at least its agent-clustered standard error),
     else `model` is left at its start. With `refit`, a kept fine-tune is then run again
     from the start on train and val together (`refit_on_train_and_val`, `refit_schedule`)
-    and `model` ends at that state. A kept fine-tune is served at `blend` of the way from
-    the start to that state (1: the fine-tune itself).
+    and `model` ends at that state. The state judged (and, kept, served) lies `blend` of
+    the way from the start to the best run's state (1: the fine-tune itself), or (None)
+    at the share of `FINETUNE_BLENDS` best on val, ties going to the larger.
 
     Progress counts `finetune_units`; work that does not run is counted as done.
     """
@@ -383,8 +389,13 @@ def finetune_choosing_rate(
             state = {k: v.detach().clone() for k, v in model.state_dict().items()}
             best = (score, rate, state, run)
     assert best is not None  # `rates` is never empty
-    model.load_state_dict(best[2])
-    gain, standard_error, kept = significant_gain(start_errors, val_errors(), val)
+    shares = FINETUNE_BLENDS if blend is None else (blend,)
+    tried = {}
+    for share in shares:
+        model.load_state_dict(blended(start, best[2], share))
+        tried[share] = val_errors()
+    chosen = min(shares, key=lambda share: float(tried[share].mean()))
+    gain, standard_error, kept = significant_gain(start_errors, tried[chosen], val)
     schedule = refit_schedule(best[3]) if kept and refit else []
     if not kept or schedule:
         model.load_state_dict(start)
@@ -402,16 +413,9 @@ def finetune_choosing_rate(
             forecasts=forecasts,
         )
         history.extend({**entry, "start_lr": best[1]} for entry in refit_run)
-    if kept and blend != 1.0:
-        tuned = model.state_dict()
-        model.load_state_dict(
-            {
-                name: torch.lerp(start[name], tensor, blend)
-                if tensor.is_floating_point()
-                else tensor
-                for name, tensor in tuned.items()
-            }
-        )
+        model.load_state_dict(blended(start, model.state_dict(), chosen))
+    elif kept:
+        model.load_state_dict(blended(start, best[2], chosen))
     if progress is not None:
         progress.skip_to(
             first_unit
@@ -420,5 +424,25 @@ def finetune_choosing_rate(
             )
         )
     return FinetuneChoice(
-        history, best[1], kept, best[0], gain, standard_error, len(schedule), blend
+        history,
+        best[1],
+        kept,
+        float(tried[chosen].mean()),
+        gain,
+        standard_error,
+        len(schedule),
+        chosen,
+        {share: float(errors.mean()) for share, errors in tried.items()},
     )
+
+
+def blended(
+    start: dict[str, torch.Tensor], tuned: dict[str, torch.Tensor], share: float
+) -> dict[str, torch.Tensor]:
+    """The state `share` of the way from `start` to `tuned` (floating-point entries)."""
+    if share == 1.0:
+        return tuned
+    return {
+        name: torch.lerp(start[name], tensor, share) if tensor.is_floating_point() else tensor
+        for name, tensor in tuned.items()
+    }

@@ -4,10 +4,14 @@ Requests that arrive while a forward runs wait for it and then go through the ne
 forward together (up to MAX_BATCH_SCENES scenes): one client pays no waiting time, many
 clients share forwards. Each request's scenes are checked and moved into their ego
 frames on their own, so a bad scene fails its own request only, and a scene's plan is
-the one it gets when planned alone. One worker thread runs every forward: the event loop
-never runs one, and concurrent requests never oversubscribe the torch threads. The
-forward is the model's TorchScript trace (immp_core/export.py), which plans exactly as
-the model does (tests/test_export.py) at a fraction of the per-forward cost.
+the one it gets when planned alone. A forward of many scenes runs on one worker thread,
+so the event loop goes on reading the requests that will share the next one. A lone
+small request (at most INLINE_MAX_SCENES scenes, nothing else waiting, no forward
+running) is planned on the event loop itself: its forward takes about a millisecond, and
+the two thread hand-overs it saves cost a third of that again. Either way at most one
+forward runs at a time, so concurrent requests never oversubscribe the torch threads.
+The forward is the model's TorchScript trace (immp_core/export.py), which plans exactly
+as the model does (tests/test_export.py) at a fraction of the per-forward cost.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ from immp_core.planning import (
 )
 
 MAX_BATCH_SCENES = 256
+INLINE_MAX_SCENES = 8
 
 Outcome = np.ndarray | Exception
 
@@ -69,9 +74,9 @@ class PlanBatcher:
         on_forward: Callable[[int], None] | None = None,
         threads: int | None = None,
     ) -> None:
-        """`threads`: torch's intra-op threads of the forwards, set when the forward thread
-        starts (torch keeps one setting per process, so other threads may see it too);
-        None leaves torch's setting as it is."""
+        """`threads`: torch's intra-op threads of the forwards, set in each thread that runs
+        one before its first (the worker thread and the event loop's); None leaves torch's
+        setting as it is."""
         self.max_batch_scenes = max_batch_scenes
         self.on_forward = on_forward  # told the scene count of every forward (/metrics)
         self.forwards = 0  # how many forwards ran (tests read it)
@@ -81,6 +86,8 @@ class PlanBatcher:
         )
         self._waiting: dict[str, list[tuple[Sequence[Scene], asyncio.Future[np.ndarray]]]] = {}
         self._drains: dict[str, asyncio.Task[None]] = {}
+        self._on_worker = 0  # forwards running on the worker thread now
+        self._loop_threads_set = False
 
     def _start_forward_thread(self) -> None:
         if self.threads is not None:
@@ -111,9 +118,18 @@ class PlanBatcher:
                     self._waiting[model_id] = rest + self._waiting.get(model_id, [])
                 requests = [request for request, _ in batch]
                 try:
-                    outcomes = await loop.run_in_executor(
-                        self._worker, plan_requests, model, requests
-                    )
+                    if len(batch) == 1 and scenes <= INLINE_MAX_SCENES and not (
+                        rest or self._on_worker or self._waiting
+                    ):
+                        outcomes = self._plan_on_loop(model, requests)
+                    else:
+                        self._on_worker += 1
+                        try:
+                            outcomes = await loop.run_in_executor(
+                                self._worker, plan_requests, model, requests
+                            )
+                        finally:
+                            self._on_worker -= 1
                 except Exception as error:  # a model that fails fails the requests it had
                     outcomes = [error] * len(batch)
                 self.forwards += 1
@@ -128,6 +144,14 @@ class PlanBatcher:
                         done.set_result(outcome)
         finally:
             del self._drains[model_id]
+
+    def _plan_on_loop(
+        self, model: torch.jit.ScriptModule, requests: Sequence[Sequence[Scene]]
+    ) -> list[Outcome]:
+        if not self._loop_threads_set:
+            self._start_forward_thread()
+            self._loop_threads_set = True
+        return plan_requests(model, requests)
 
     def close(self) -> None:
         self._worker.shutdown(wait=False, cancel_futures=True)

@@ -5,7 +5,8 @@ still gets the plans it gets alone, and a bad scene fails only its own request. 
 same" is up to float32 rounding: BLAS picks its kernels by batch size (a single row is
 multiplied by another kernel than many), so plans may differ in the last bit of float32
 (~1e-7 m here); PLAN_ROUNDING_M is far below any real difference (millimetres).
-Forwards run at the torch threads asked for (IMMP_PLAN_THREADS). Tokens and model
+Forwards run at the torch threads asked for (IMMP_PLAN_THREADS), a lone small request's
+on the event loop and a shared or large one on the worker thread. Tokens and model
 references are served from memory, but a token revoked or an alias
 moved through this process is followed by the very next request.
 """
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import hashlib
+import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -24,7 +26,7 @@ from immp_core.export import traced_planner
 from immp_core.models.registry import build
 from immp_core.planning import Scene, SceneError, plan_world
 from service.demo import scene_at, thor_table
-from service.plan_batcher import PlanBatcher
+from service.plan_batcher import INLINE_MAX_SCENES, PlanBatcher
 
 PLAN_ROUNDING_M = 1e-5
 CONFIGS = {
@@ -96,6 +98,33 @@ def test_batches_hold_at_most_max_batch_scenes(thor_scenes) -> None:
     assert batcher.forwards == 3 and sizes == [4, 4, 2]
     alone = np.concatenate([plan_world(model, [as_scene(s)]) for s in thor_scenes[:10]])
     np.testing.assert_allclose(np.concatenate(outcomes), alone, rtol=0, atol=PLAN_ROUNDING_M)
+
+
+def test_a_lone_small_request_is_planned_on_the_loop_and_others_on_the_worker(
+    thor_scenes,
+) -> None:
+    where: list[tuple[str, int]] = []
+
+    def planner(ego: torch.Tensor, _neighbors: torch.Tensor) -> torch.Tensor:
+        on_loop = threading.current_thread() is loop_thread
+        where.append(("loop" if on_loop else "worker", len(ego)))
+        return torch.zeros(len(ego), 12, 2, dtype=torch.float64)
+
+    scene = as_scene(thor_scenes[0])
+    batcher = PlanBatcher()
+    loop_thread = threading.current_thread()  # asyncio.run's loop runs on this thread
+
+    async def requests() -> None:
+        await batcher.plan("mdl_x", planner, [scene])  # type: ignore[arg-type]
+        await batcher.plan("mdl_x", planner, [scene] * (INLINE_MAX_SCENES + 1))  # type: ignore[arg-type]
+        # Three at once share one forward, on the worker.
+        await asyncio.gather(*(batcher.plan("mdl_x", planner, [scene]) for _ in range(3)))  # type: ignore[arg-type]
+
+    try:
+        asyncio.run(requests())
+    finally:
+        batcher.close()
+    assert where == [("loop", 1), ("worker", INLINE_MAX_SCENES + 1), ("worker", 3)]
 
 
 @pytest.mark.parametrize("threads", [1, 2])

@@ -118,8 +118,10 @@ class PlanBatcher:
                     self._waiting[model_id] = rest + self._waiting.get(model_id, [])
                 requests = [request for request, _ in batch]
                 try:
-                    if len(batch) == 1 and scenes <= INLINE_MAX_SCENES and not (
-                        rest or self._on_worker or self._waiting
+                    if (
+                        len(batch) == 1
+                        and scenes <= INLINE_MAX_SCENES
+                        and not (rest or self._on_worker or self._waiting)
                     ):
                         outcomes = self._plan_on_loop(model, requests)
                     else:

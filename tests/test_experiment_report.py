@@ -123,8 +123,9 @@ def test_reports_give_the_pool_interval_the_backbone_used(tmp_path: Path) -> Non
 def test_results_md_says_what_each_seed_chose_on_val(tmp_path: Path) -> None:
     result = _result()
     metrics = {"ade": 0.6, "fde": 1.2, "cr": 0.01, "mr": 0.5, "jerk": 0.1}
-    for seed, kept in ((0, True), (1, False)):
+    for seed, kept, blend in ((0, True, 1.0), (1, False, 1.0), (2, True, 0.5)):
         finetune = {
+            "blend": blend,
             "val_ade": 0.5,
             "lr": 3e-4,
             "kept": kept,
@@ -150,8 +151,9 @@ def test_results_md_says_what_each_seed_chose_on_val(tmp_path: Path) -> None:
     assert "- IMMP: seed 0: weights of epoch 7\n" in text
     assert (
         "- IMMP + Finetune: seed 0: fine-tune kept at lr 0.0003 (val gain +0.0123 ± 0.0051 m); "
-        "seed 1: fine-tune not kept (val gain +0.0004 m)\n"
+        "seed 1: fine-tune not kept (val gain +0.0004 m); seed 2: fine-tune kept at lr 0.0003, "
+        "served at share 0.5 of its change (val gain +0.0123 ± 0.0051 m)\n"
     ) in text
     assert "Ensemble-AVG:" not in text
     saved = json.loads((tmp_path / "results.json").read_text())
-    assert saved["runs"][-1]["choices"]["finetune"]["kept"] is False
+    assert saved["runs"][-2]["choices"]["finetune"]["kept"] is False

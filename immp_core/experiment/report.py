@@ -124,6 +124,8 @@ def _choice_text(choices: Mapping[str, Any]) -> str:
         error = finetune["val_gain_standard_error"]
         noise = "" if error is None else f" ± {error:.4f}"
         verdict = f"kept at lr {finetune['lr']:g}" if finetune["kept"] else "not kept"
+        if finetune["kept"] and finetune.get("blend", 1.0) != 1.0:
+            verdict += f", served at share {finetune['blend']:g} of its change"
         parts.append(f"fine-tune {verdict} (val gain {finetune['val_gain']:+.4f}{noise} m)")
     return ", ".join(parts) or "-"
 

@@ -171,8 +171,8 @@ def report(metrics: dict) -> None:
             f"standard error {'-' if error is None else f'{error:.4f}'}: "
             f"{'kept' if tune['kept'] else 'not kept, the merge is served'}"
         )
-        tried = ", ".join(f"{share:g}: {ade:.4f}" for share, ade in tune["blend_val_ades"])
-        print(f"  share of the fine-tune judged: {tune['blend']:g} (val ADE per share {tried})")
+        if tune["blend"] != 1.0:
+            print(f"  judged and served at share {tune['blend']:g} of its change")
         if tune.get("refit_epochs"):
             print(
                 f"  its val ADE before the refit {tune['val_ade']:.3f}; refit on train + val for "

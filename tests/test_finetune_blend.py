@@ -1,5 +1,5 @@
-"""A fine-tune served part way: the share chosen on val, and Domain Adaptation's through
-the budget."""
+"""A fine-tune served part way: the share judged on val and served, and Domain
+Adaptation's through the budget."""
 
 from __future__ import annotations
 
@@ -87,46 +87,44 @@ def val_errors_near(monkeypatch, target: dict[str, torch.Tensor]) -> None:
     monkeypatch.setattr(finetune_module, "plan_errors", errors)
 
 
-def test_val_chooses_the_share_of_the_fine_tune_to_serve(splits, monkeypatch):
+def test_the_share_is_what_val_judges_and_what_is_served(splits, monkeypatch):
     monkeypatch.setattr(significance, "SIGNIFICANT_STANDARD_ERRORS", 0.0)
     start = fresh_model().state_dict()
     tuned, _ = choose(splits, blend=1.0)
     refit, _ = choose(splits, blend=1.0, refit=True)
     midpoint = {name: (start[name] + tuned[name]) / 2 for name in start}
     assert distance(tuned, start) > 0
-    # Val best at the midpoint: the midpoint is judged, kept and served.
-    val_errors_near(monkeypatch, midpoint)
-    served, choice = choose(splits, blend=None)
+    # The nearer the fine-tune, the better on val: the midpoint gains, is kept and served.
+    val_errors_near(monkeypatch, tuned)
+    served, choice = choose(splits, blend=0.5)
     assert choice.kept and choice.blend == 0.5
-    assert choice.blend_val_ades[0.5] < choice.blend_val_ades[1.0]
-    assert choice.val_ade == choice.blend_val_ades[0.5]
     for name, tensor in served.items():
         torch.testing.assert_close(tensor, midpoint[name], rtol=0, atol=1e-6)
-    # With the refit, the refit state is served at the share val chose.
-    served, choice = choose(splits, blend=None, refit=True)
-    assert choice.blend == 0.5 and choice.refit_epochs > 0
+    # With the refit, the refit's state is served at the same share.
+    served, choice = choose(splits, blend=0.5, refit=True)
+    assert choice.kept and choice.refit_epochs > 0
     for name, tensor in served.items():
         halfway = (start[name] + refit[name]) / 2
         torch.testing.assert_close(tensor, halfway, rtol=0, atol=1e-6)
-    # Val best at the fine-tune itself: the whole fine-tune is served.
-    val_errors_near(monkeypatch, tuned)
-    served, choice = choose(splits, blend=None)
-    assert choice.kept and choice.blend == 1.0
-    for name, tensor in served.items():
-        assert torch.equal(tensor, tuned[name]), name
 
 
-def test_a_tie_on_val_serves_the_whole_fine_tune(splits, monkeypatch):
+def test_a_share_worse_than_the_start_on_val_is_not_kept(splits, monkeypatch):
+    monkeypatch.setattr(significance, "SIGNIFICANT_STANDARD_ERRORS", 0.0)
     start = fresh_model().state_dict()
+    tuned, _ = choose(splits, blend=1.0)
+    midpoint = {name: (start[name] + tuned[name]) / 2 for name in start}
 
     def errors(model, samples, **_):
-        at_start = distance(model.state_dict(), start) == 0
-        return np.full(len(samples), 20.0 if at_start else 10.0)
+        state = model.state_dict()
+        at_start, at_midpoint = distance(state, start) == 0, distance(state, midpoint) < 1e-9
+        return np.full(len(samples), 10.5 if at_start else 11.0 if at_midpoint else 10.0)
 
+    # The fine-tune itself beats the start on val, its midpoint does not: judged at 0.5,
+    # the fine-tune is dropped and the start served.
     monkeypatch.setattr(finetune_module, "plan_errors", errors)
-    tuned, _ = choose(splits, blend=1.0)
-    served, choice = choose(splits, blend=None)
-    assert choice.kept and choice.blend == 1.0
-    assert choice.blend_val_ades == {1.0: 10.0, 0.5: 10.0}
+    _, choice = choose(splits, blend=1.0)
+    assert choice.kept
+    served, choice = choose(splits, blend=0.5)
+    assert not choice.kept and choice.val_gain < 0
     for name, tensor in served.items():
-        assert torch.equal(tensor, tuned[name]), name
+        assert torch.equal(tensor, start[name]), name

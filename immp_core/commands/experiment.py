@@ -84,9 +84,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--finetune-blend",
         type=float,
         default=defaults.finetune_blend,
-        help="share of the fine-tune's change served, IMMP + Finetune and Domain Adaptation "
-        "alike (1: the fine-tune; 0.5: the midpoint of its start and the fine-tune, WiSE-FT; "
-        "default: 1 or 0.5, whichever is better on target val)",
+        help="share of the fine-tune's change judged on val and served, IMMP + Finetune and "
+        "Domain Adaptation alike (1: the fine-tune; 0.5: the midpoint of its start and the "
+        "fine-tune, WiSE-FT)",
     )
     parser.add_argument(
         "--imitation-loss",
@@ -125,7 +125,7 @@ def experiment(args: argparse.Namespace) -> int:
     if args.seeds < 1:
         print("immp: error: --seeds must be at least 1", file=sys.stderr)
         return 2
-    if args.finetune_blend is not None and not 0.0 <= args.finetune_blend <= 1.0:
+    if not 0.0 <= args.finetune_blend <= 1.0:
         print("immp: error: --finetune-blend must lie in [0, 1]", file=sys.stderr)
         return 2
     granularities = ["module", *[g for g in (args.granularity or []) if g != "module"]]

@@ -48,9 +48,9 @@ class Budget:
     finetune_lr: float | None = None
     # A kept fine-tune runs again on target train + val at val's choices (merge/finetune.py).
     finetune_refit: bool = True
-    # The share of the fine-tune's change served (merge/finetune.py, WiSE-FT); None: the
-    # share of `merge.finetune.FINETUNE_BLENDS` best on target val.
-    finetune_blend: float | None = None
+    # The share of a fine-tune's change judged on val and served (merge/finetune.py,
+    # WiSE-FT); 1: the fine-tune itself (README, "The fine-tune's blend").
+    finetune_blend: float = 1.0
     # Target only's run replayed from theta_0 on target train + val, up to the epoch val
     # chose (experiment/training_baselines.py): every row that trains on the target
     # then serves what it learned from train and val alike.

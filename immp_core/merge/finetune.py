@@ -14,11 +14,11 @@ train and val together. Val holds the windows recorded closest to the ones the p
 next, and a held-out split is too dear to leave unused once it has made its choices
 (README, "The fine-tune's refit").
 
-A fine-tune may be served part way (its blend): its start moved by a share of the
+A fine-tune may be served part way (`blend`): its start moved by that share of the
 fine-tune's change, a weight-space ensemble of the start and the fine-tune (WiSE-FT,
-Wortsman et al., CVPR 2022). By default the share is chosen on target val from
-`FINETUNE_BLENDS`, ties going to the whole fine-tune, before the acceptance rule judges
-the chosen state; the refit is then served at that share.
+Wortsman et al., CVPR 2022). The acceptance rule judges the state at that share, and a
+refit is served at the same share. The default serves the whole fine-tune (README, "The
+fine-tune's blend").
 """
 
 from __future__ import annotations
@@ -42,8 +42,6 @@ PLATEAU_PATIENCE = 2
 PLATEAU_FACTOR = 0.5
 # The rates tried from the same start when none is given, largest first.
 FINETUNE_LRS = (1e-3, 3e-4, 1e-4)
-# The shares of the fine-tune's change tried on target val, the whole fine-tune first.
-FINETUNE_BLENDS = (1.0, 0.5)
 
 
 def _train_epoch(
@@ -290,12 +288,11 @@ class FinetuneChoice:
     history: list[dict[str, Any]]
     rate: float
     kept: bool
-    val_ade: float  # the chosen state's val plan ADE, held out (measured before any refit)
-    val_gain: float  # the chosen state's val plan ADE gain over the start, metres
+    val_ade: float  # the judged state's val plan ADE, held out (measured before any refit)
+    val_gain: float  # the judged state's val plan ADE gain over the start, metres
     val_gain_standard_error: float  # agent-clustered
     refit_epochs: int  # epochs of the refit on train and val; 0: none ran
-    blend: float  # the share of the best run's change in the chosen state
-    blend_val_ades: dict[float, float]  # val plan ADE of each share tried
+    blend: float  # the share of the best run's change in the judged state
 
     def summary(self) -> dict[str, Any]:
         """The choice as JSON: rate, kept, val ADE and gain with its error, refit epochs."""
@@ -306,7 +303,6 @@ class FinetuneChoice:
             "kept": self.kept,
             "refit_epochs": self.refit_epochs,
             "blend": self.blend,
-            "blend_val_ades": [[share, ade] for share, ade in self.blend_val_ades.items()],
             "val_gain": self.val_gain,
             # None where val holds too few agents to measure its noise (JSON has no inf).
             "val_gain_standard_error": None if math.isinf(error) else error,
@@ -322,7 +318,7 @@ def finetune_choosing_rate(
     lr: float | None,
     patience: int,
     refit: bool,
-    blend: float | None = None,
+    blend: float = 1.0,
     batch_size: int = 128,
     max_neighbors: int | None = None,
     seed: int = 0,
@@ -335,8 +331,8 @@ def finetune_choosing_rate(
     else `model` is left at its start. With `refit`, a kept fine-tune is then run again
     from the start on train and val together (`refit_on_train_and_val`, `refit_schedule`)
     and `model` ends at that state. The state judged (and, kept, served) lies `blend` of
-    the way from the start to the best run's state (1: the fine-tune itself), or (None)
-    at the share of `FINETUNE_BLENDS` best on val, ties going to the larger.
+    the way from the start to the best run's state (1: the fine-tune itself), a refit
+    the same share of the way to the refit's state.
 
     Progress counts `finetune_units`; work that does not run is counted as done.
     """
@@ -389,13 +385,9 @@ def finetune_choosing_rate(
             state = {k: v.detach().clone() for k, v in model.state_dict().items()}
             best = (score, rate, state, run)
     assert best is not None  # `rates` is never empty
-    shares = FINETUNE_BLENDS if blend is None else (blend,)
-    tried = {}
-    for share in shares:
-        model.load_state_dict(blended(start, best[2], share))
-        tried[share] = val_errors()
-    chosen = min(shares, key=lambda share: float(tried[share].mean()))
-    gain, standard_error, kept = significant_gain(start_errors, tried[chosen], val)
+    model.load_state_dict(blended(start, best[2], blend))
+    judged_errors = val_errors()
+    gain, standard_error, kept = significant_gain(start_errors, judged_errors, val)
     schedule = refit_schedule(best[3]) if kept and refit else []
     if not kept or schedule:
         model.load_state_dict(start)
@@ -413,9 +405,7 @@ def finetune_choosing_rate(
             forecasts=forecasts,
         )
         history.extend({**entry, "start_lr": best[1]} for entry in refit_run)
-        model.load_state_dict(blended(start, model.state_dict(), chosen))
-    elif kept:
-        model.load_state_dict(blended(start, best[2], chosen))
+        model.load_state_dict(blended(start, model.state_dict(), blend))
     if progress is not None:
         progress.skip_to(
             first_unit
@@ -427,12 +417,11 @@ def finetune_choosing_rate(
         history,
         best[1],
         kept,
-        float(tried[chosen].mean()),
+        float(judged_errors.mean()),
         gain,
         standard_error,
         len(schedule),
-        chosen,
-        {share: float(errors.mean()) for share, errors in tried.items()},
+        blend,
     )
 
 

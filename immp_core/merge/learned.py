@@ -107,13 +107,11 @@ class LearnedMerge(MergeMethod):
         MethodParameter(
             "finetune_blend",
             "float",
-            None,
-            "share of the fine-tune's change served: 1 serves the fine-tune, 0.5 the midpoint "
-            "of the merge and the fine-tune in weight space (WiSE-FT); default: 1 or 0.5, "
-            "whichever is better on target val",
+            1.0,
+            "share of the fine-tune's change judged on val and served: 1 serves the fine-tune, "
+            "0.5 the midpoint of the merge and the fine-tune in weight space (WiSE-FT)",
             minimum=0.0,
             maximum=1.0,
-            optional=True,
         ),
     )
 

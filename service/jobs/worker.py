@@ -367,10 +367,8 @@ def finetune_decision(result: MergeResult) -> dict[str, Any]:
             # The held-out val ADE of the state val chose, before any refit saw val.
             "val_ade": selected["finetune_val_ade"],
             "refit_epochs": selected["finetune_refit_epochs"],
-            # The share of the fine-tune's change in the state judged (and, kept, served),
-            # and the val ADE of each share tried: [[share, val ADE], ...].
+            # The share of the fine-tune's change in the state judged (and, kept, served).
             "blend": selected["finetune_blend"],
-            "blend_val_ades": selected["finetune_blend_val_ades"],
         }
     }
 

@@ -404,10 +404,8 @@ def check_evaluation(metrics: dict, pool: dict, tiny_models, merged: Checkpoint)
         "val_ade",
         "refit_epochs",
         "blend",
-        "blend_val_ades",
     }
-    tried = dict(tune["blend_val_ades"])
-    assert tune["blend"] in tried and tune["val_ade"] == pytest.approx(tried[tune["blend"]])
+    assert tune["blend"] == 1.0
     val = metrics["target_val"]
     before = val["merged_before_finetune"]["ade"]
     assert tune["val_ade"] == pytest.approx(before - tune["val_gain"], abs=1e-5)

@@ -82,14 +82,14 @@ class PlanBatcher:
         self.forwards = 0  # how many forwards ran (tests read it)
         self.threads = threads
         self._worker = ThreadPoolExecutor(
-            max_workers=1, thread_name_prefix="plan-forward", initializer=self._start_forward_thread
+            max_workers=1, thread_name_prefix="plan-forward", initializer=self._set_torch_threads
         )
         self._waiting: dict[str, list[tuple[Sequence[Scene], asyncio.Future[np.ndarray]]]] = {}
         self._drains: dict[str, asyncio.Task[None]] = {}
         self._on_worker = 0  # forwards running on the worker thread now
         self._loop_threads_set = False
 
-    def _start_forward_thread(self) -> None:
+    def _set_torch_threads(self) -> None:
         if self.threads is not None:
             torch.set_num_threads(self.threads)
 
@@ -118,10 +118,11 @@ class PlanBatcher:
                     self._waiting[model_id] = rest + self._waiting.get(model_id, [])
                 requests = [request for request, _ in batch]
                 try:
+                    # Nothing else waits (`rest` went back into `_waiting`) or runs.
                     if (
                         len(batch) == 1
                         and scenes <= INLINE_MAX_SCENES
-                        and not (rest or self._on_worker or self._waiting)
+                        and not (self._on_worker or self._waiting)
                     ):
                         outcomes = self._plan_on_loop(model, requests)
                     else:
@@ -151,7 +152,7 @@ class PlanBatcher:
         self, model: torch.jit.ScriptModule, requests: Sequence[Sequence[Scene]]
     ) -> list[Outcome]:
         if not self._loop_threads_set:
-            self._start_forward_thread()
+            self._set_torch_threads()
             self._loop_threads_set = True
         return plan_requests(model, requests)
 

@@ -35,6 +35,8 @@ from immp_core.merge.registry import MAX_EPOCHS, MAX_LR, MergeMethod, MethodPara
 from immp_core.merge.task_vectors import GRANULARITIES
 
 KEEP_CHOICES = ("best", "last")
+# The fine-tune's choices (FinetuneChoice.summary) sit in `selected` under this prefix.
+FINETUNE_KEY_PREFIX = "finetune_"
 
 
 class LearnedMerge(MergeMethod):
@@ -218,7 +220,9 @@ class LearnedMerge(MergeMethod):
             )
             history.extend(choice.history)
             parameters = {name: p.detach() for name, p in model.named_parameters()}
-            selected.update({f"finetune_{key}": value for key, value in choice.summary().items()})
+            selected.update(
+                {FINETUNE_KEY_PREFIX + key: value for key, value in choice.summary().items()}
+            )
         report = {
             label: {group: float(best_weights[i, j]) for j, group in enumerate(vectors.groups)}
             for i, label in enumerate(context.labels)

@@ -23,6 +23,7 @@ from immp_core.data.samples import SampleSet
 from immp_core.device import resolve_device
 from immp_core.errors import ImmpError, OperationCancelledError
 from immp_core.merge import MergeResult, run_merge
+from immp_core.merge.learned import FINETUNE_KEY_PREFIX
 from immp_core.models.registry import architecture_class
 from service.errors import JobTimeLimitError
 from service.jobs.evaluation import evaluate_job
@@ -356,21 +357,14 @@ def finetune_decision(result: MergeResult) -> dict[str, Any]:
     error} for a job that fine-tuned, else nothing: the user sees why a fine-tune that
     gained a little on val was dropped, or kept."""
     selected = result.lineage.get("selected", {})
-    if "finetune_kept" not in selected:
-        return {}
-    return {
-        "finetune": {
-            "kept": selected["finetune_kept"],
-            "lr": selected["finetune_lr"],
-            "val_gain": selected["finetune_val_gain"],
-            "val_gain_standard_error": selected["finetune_val_gain_standard_error"],
-            # The held-out val ADE of the state val chose, before any refit saw val.
-            "val_ade": selected["finetune_val_ade"],
-            "refit_epochs": selected["finetune_refit_epochs"],
-            # The share of the fine-tune's change in the state judged (and, kept, served).
-            "blend": selected["finetune_blend"],
-        }
+    decision = {
+        key.removeprefix(FINETUNE_KEY_PREFIX): value
+        for key, value in selected.items()
+        if key.startswith(FINETUNE_KEY_PREFIX)
     }
+    # FinetuneChoice.summary: its val_ade is the held-out val ADE of the state judged,
+    # measured before any refit saw val.
+    return {"finetune": decision} if decision else {}
 
 
 def job_result(blobs: BlobStore, outcome: JobOutcome) -> JobResult:

@@ -14,10 +14,12 @@ sides differ in how the process's allocator keeps memory:
   before the clock, as training computes it once per stage, not per step);
 - ours, no carried: ours with the frozen forecaster run in every step (what carrying
   its forecasts saves);
-- today: the same step with glibc's malloc left as it was and the frozen forecaster run
-  in every step, as training ran before;
+- today: the same step with glibc's malloc left as it was, the frozen forecaster run
+  in every step, and the maxima over the neighbours (the CHOMP cost's worst neighbour,
+  DTPP's closest one) taken over a graph of every neighbour, as training ran before;
 - reference layout: every sample padded to 150 neighbours with every padded row run
-  through the LSTMs, as the reference authors' models compute, glibc's malloc as theirs.
+  through the LSTMs, as the reference authors' models compute, glibc's malloc and the
+  dense maxima as theirs.
 
 Batches are built before the clock starts: only forward + backward + step is timed, in
 wall-clock seconds and in the side's CPU seconds (both threads: the steadier figure on a
@@ -44,7 +46,7 @@ import resource
 import sys
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager, nullcontext
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, replace
 from multiprocessing.connection import Connection
 
@@ -55,11 +57,12 @@ from torch import nn
 from torch.profiler import ProfilerActivity, profile
 from torch.utils.flop_counter import FlopCounterMode
 
+from immp_core import losses
 from immp_core.data.batch import Batch, collate
 from immp_core.data.domains import load_split
 from immp_core.device import resolve_device
 from immp_core.errors import ImmpError
-from immp_core.models import layers
+from immp_core.models import dtpp, layers
 from immp_core.models.base import Planner
 from immp_core.models.registry import architectures
 from immp_core.openmp import describe_waits
@@ -112,6 +115,48 @@ def dense_encoders() -> Iterator[None]:
             module.final_hidden = original  # type: ignore[attr-defined]
 
 
+def dense_chomp_costs(
+    plan: torch.Tensor,
+    neighbor_future: torch.Tensor,
+    neighbor_future_mask: torch.Tensor,
+    threshold: float = 0.6,
+    eps: float = 0.2,
+) -> torch.Tensor:
+    """`losses.chomp_collision_costs` as today computes it: every neighbour in the graph."""
+    if neighbor_future.shape[-3] == 0:
+        return plan.new_zeros(torch.broadcast_shapes(plan.shape[:-2], neighbor_future.shape[:-3]))
+    return losses.per_neighbor_chomp_costs(
+        plan.unsqueeze(-3), neighbor_future, neighbor_future_mask, threshold, eps
+    ).amax(dim=-1)
+
+
+def dense_nearest_proximity(
+    plans: torch.Tensor, predictions: torch.Tensor, neighbor_mask: torch.Tensor
+) -> torch.Tensor:
+    """DTPP's `_nearest_proximity` as today computes it: every neighbour in the graph."""
+    gaps = plans.unsqueeze(3) - predictions.unsqueeze(2)
+    closeness = torch.exp(-gaps.square().sum(-1) / (2 * dtpp.PROXIMITY_SIGMA**2))
+    return torch.where(neighbor_mask[:, None, None, :, None], closeness, 0.0).amax(dim=3)
+
+
+@contextmanager
+def dense_maxima() -> Iterator[None]:
+    """Swap the maxima over neighbours found without gradient for today's dense ones."""
+    swaps = [
+        (losses, "chomp_collision_costs", dense_chomp_costs),
+        (dtpp, "chomp_collision_costs", dense_chomp_costs),
+        (dtpp, "_nearest_proximity", dense_nearest_proximity),
+    ]
+    originals = [getattr(module, name) for module, name, _ in swaps]
+    for module, name, dense in swaps:
+        setattr(module, name, dense)
+    try:
+        yield
+    finally:
+        for (module, name, _), original in zip(swaps, originals, strict=True):
+            setattr(module, name, original)
+
+
 @dataclass(frozen=True)
 class Setup:
     """What every side process needs to build the same batches and run under the same terms."""
@@ -156,13 +201,18 @@ class SideSpec:
     dense: bool  # the reference layout: 150 agents, every padded row through the LSTMs
     keeps_memory: bool  # training mode's allocator setting, as ours
     frozen_forecasts: bool  # batches carry a frozen stage's output, as ours
+    dense_maxima: bool  # maxima over neighbours through a graph of all of them, as today
 
 
 SIDES = {
-    "ours": SideSpec(dense=False, keeps_memory=True, frozen_forecasts=True),
-    "ours, no carried": SideSpec(dense=False, keeps_memory=True, frozen_forecasts=False),
-    "today": SideSpec(dense=False, keeps_memory=False, frozen_forecasts=False),
-    "reference layout": SideSpec(dense=True, keeps_memory=False, frozen_forecasts=False),
+    "ours": SideSpec(dense=False, keeps_memory=True, frozen_forecasts=True, dense_maxima=False),
+    "ours, no carried": SideSpec(
+        dense=False, keeps_memory=True, frozen_forecasts=False, dense_maxima=False
+    ),
+    "today": SideSpec(dense=False, keeps_memory=False, frozen_forecasts=False, dense_maxima=True),
+    "reference layout": SideSpec(
+        dense=True, keeps_memory=False, frozen_forecasts=False, dense_maxima=True
+    ),
 }
 
 
@@ -182,16 +232,26 @@ class Side:
         )
         if spec.dense:
             batches = [pad_neighbors(b, REFERENCE_AGENTS) for b in batches]
-        self.stage, self.batches, self.dense = stage, batches, spec.dense
+        self.stage, self.batches, self.spec = stage, batches, spec
         self.seconds = self.cpu_seconds = 0.0
         self.faults = 0
         self.losses: list[float] = []
+
+    @contextmanager
+    def computed_as_side(self) -> Iterator[None]:
+        """Inside, the backbones compute as this side does (its encoders and its maxima)."""
+        with ExitStack() as stack:
+            if self.spec.dense:
+                stack.enter_context(dense_encoders())
+            if self.spec.dense_maxima:
+                stack.enter_context(dense_maxima())
+            yield
 
     def step(self, index: int, timed: bool) -> None:
         device = self.batches[index].ego_past.device
         _synchronize(device)
         start, cpu_start, faults = time.perf_counter(), time.process_time(), _minor_faults()
-        with dense_encoders() if self.dense else nullcontext():
+        with self.computed_as_side():
             loss = self.model.loss(self.batches[index], self.stage)
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -224,7 +284,7 @@ class Side:
         ]
         counter = FlopCounterMode(display=False)
         try:
-            with counter, dense_encoders() if self.dense else nullcontext():
+            with counter, self.computed_as_side():
                 self.model.loss(self.batches[index], self.stage).backward()
         finally:
             for hook in hooks:

@@ -90,7 +90,25 @@ def chomp_collision_costs(
     """
     if neighbor_future.shape[-3] == 0:
         return plan.new_zeros(torch.broadcast_shapes(plan.shape[:-2], neighbor_future.shape[:-3]))
-    squared = (plan.unsqueeze(-3) - neighbor_future).square().sum(-1)
+    # Only the worst neighbour's cost is the result (and the only one a max passes
+    # gradient to), so find it without building a graph over every neighbour, then
+    # compute that neighbour's cost alone with gradient: the same value and gradient,
+    # at a small share of the autograd memory and backward work.
+    with torch.no_grad():
+        worst = per_neighbor_chomp_costs(
+            plan.unsqueeze(-3), neighbor_future, neighbor_future_mask, threshold, eps
+        ).argmax(dim=-1)
+    index = worst[..., None, None]
+    future = torch.take_along_dim(neighbor_future, index[..., None], dim=-3).squeeze(-3)
+    mask = torch.take_along_dim(neighbor_future_mask, index, dim=-2).squeeze(-2)
+    return per_neighbor_chomp_costs(plan, future, mask, threshold, eps)
+
+
+def per_neighbor_chomp_costs(
+    plan: torch.Tensor, future: torch.Tensor, mask: torch.Tensor, threshold: float, eps: float
+) -> torch.Tensor:
+    """The CHOMP cost of `plan` against `future` (..., T, 2), summed over the masked steps."""
+    squared = (plan - future).square().sum(-1)
     distance = squared.clamp_min(_MIN_SQUARED_DISTANCE).sqrt()
     depth = distance - threshold
     cost = torch.where(
@@ -98,6 +116,4 @@ def chomp_collision_costs(
         eps / 2 - depth,
         torch.where(depth < eps, (depth - eps).square() / (2 * eps), torch.zeros_like(depth)),
     )
-    per_neighbor = (cost * neighbor_future_mask.to(cost.dtype)).sum(-1)
-    # Costs are >= 0, so padded neighbours (cost 0) never win the max over real ones.
-    return per_neighbor.amax(dim=-1)
+    return (cost * mask.to(cost.dtype)).sum(-1)

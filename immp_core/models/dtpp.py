@@ -70,6 +70,7 @@ from immp_core.models.layers import (
     constant_velocity,
     encode_interaction,
     interaction_transformer,
+    mlp_of_concat,
     zero_linear,
 )
 from immp_core.models.limits import non_negative_float, positive_int
@@ -152,24 +153,16 @@ class TreeDecoder(nn.Module):
     def forward(self, ego: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, H) ego token -> leaf residuals (B, M, M, 12, 2), branch residuals (B, M, S, 2)."""
         manoeuvres = self.manoeuvres.to(ego.dtype)
-        count, size = len(manoeuvres), ego.shape[0]
+        count = len(manoeuvres)
         branch_anchor = _accelerated(manoeuvres, self.branch_steps)  # (M, S, 2)
-        branch_input = torch.cat(
-            [ego.unsqueeze(1).expand(-1, count, -1), manoeuvres.expand(size, -1, -1)], dim=-1
-        )
-        branch_features = self.branch_layer(branch_input)  # (B, M, 2H)
+        # Each layer reads [shared token, manoeuvre]: the token's product is taken once.
+        branch_features = mlp_of_concat(self.branch_layer, ego.unsqueeze(1), manoeuvres)
         corrections = self.branch_head(branch_features).unflatten(-1, (self.branch_steps, 2))
         branches = branch_anchor + corrections.cumsum(dim=-2)  # (B, M, S, 2)
 
         child_steps = PRED_STEPS - self.branch_steps
-        child_input = torch.cat(
-            [
-                branch_features.unsqueeze(2).expand(-1, -1, count, -1),
-                manoeuvres.expand(size, count, -1, -1),
-            ],
-            dim=-1,
-        )
-        child_corrections = self.child_head(self.child_layer(child_input)).unflatten(
+        child_features = mlp_of_concat(self.child_layer, branch_features.unsqueeze(2), manoeuvres)
+        child_corrections = self.child_head(child_features).unflatten(
             -1, (child_steps, 2)
         )  # (B, M, M, C, 2)
         # A child continues its branch's last position at the branch's last velocity.
@@ -205,10 +198,10 @@ class ConditionalPredictor(nn.Module):
         self, agents: torch.Tensor, branch_plans: torch.Tensor, baseline: torch.Tensor
     ) -> torch.Tensor:
         """agents (B, K, H), branch plans (B, M, S, 2), constant velocity (B, K, 12, 2)."""
-        count, neighbors = branch_plans.shape[1], agents.shape[1]
-        plans = branch_plans.flatten(-2).unsqueeze(2).expand(-1, -1, neighbors, -1)
-        tokens = agents.unsqueeze(1).expand(-1, count, -1, -1)
-        steps = self.decoder(torch.cat([tokens, plans], dim=-1)).unflatten(-1, (PRED_STEPS, 2))
+        # [agent token, branch plan] per (branch, agent); each part's product is taken once.
+        plans = branch_plans.flatten(-2).unsqueeze(2)  # (B, M, 1, 2S)
+        steps = mlp_of_concat(self.decoder, agents.unsqueeze(1), plans)
+        steps = steps.unflatten(-1, (PRED_STEPS, 2))
         return baseline.unsqueeze(1) + steps.cumsum(dim=-2)
 
 
@@ -233,10 +226,7 @@ class LearnedCost(nn.Module):
     ) -> torch.Tensor:
         """ego (B, H), features (B, L, F), residuals (B, L, 12, 2) -> cost (B, L)."""
         weighted = (features * self.weights(ego).unsqueeze(1)).sum(-1)
-        leaves = residuals.shape[1]
-        latent = self.latent(
-            torch.cat([ego.unsqueeze(1).expand(-1, leaves, -1), residuals.flatten(-2)], dim=-1)
-        )
+        latent = mlp_of_concat(self.latent, ego.unsqueeze(1), residuals.flatten(-2))
         return weighted + latent.squeeze(-1)
 
 
@@ -256,12 +246,7 @@ def cost_features(
     path = torch.cat([rest, residuals], dim=-2)
     acceleration = torch.diff(path, n=2, dim=-2)[..., 1:, :] / STEP_SECONDS**2
     jerk = torch.diff(path, n=3, dim=-2) / STEP_SECONDS**3
-    # Leaf (p, c) meets the neighbours as predicted under its branch p.
-    gaps = plans.unsqueeze(3) - predictions.unsqueeze(2)  # (B, M, M, K, 12, 2)
-    closeness = torch.exp(-gaps.square().sum(-1) / (2 * PROXIMITY_SIGMA**2))
-    real = neighbor_mask[:, None, None, :, None]
-    # Closeness is >= 0, so the zeros of padded neighbours never win the max.
-    nearest = torch.where(real, closeness, 0.0).amax(dim=3)  # (B, M, M, 12)
+    nearest = _nearest_proximity(plans, predictions, neighbor_mask)
     features = torch.stack(
         [
             _norm(residuals).mean(-1),
@@ -274,6 +259,27 @@ def cost_features(
         dim=-1,
     )
     return features.flatten(1, 2)
+
+
+def _nearest_proximity(
+    plans: torch.Tensor, predictions: torch.Tensor, neighbor_mask: torch.Tensor
+) -> torch.Tensor:
+    """(B, M, M, 12) exp(-d^2 / 2 sigma^2) of every leaf step to its closest real neighbour.
+
+    Leaf (p, c) meets the neighbours as predicted under its branch p. The closest one is
+    found without gradient over all K, then its proximity alone is computed with
+    gradient: the value and gradient of a max over every neighbour's proximity (which
+    passes gradient to the closest alone), without a graph over (B, M, M, K, 12, 2).
+    No real neighbour gives 0.
+    """
+    with torch.no_grad():
+        squared = (plans.unsqueeze(3) - predictions.unsqueeze(2)).square().sum(-1)
+        real = neighbor_mask[:, None, None, :, None]
+        closest = torch.where(real, squared, torch.inf).argmin(dim=3, keepdim=True)
+    chosen = torch.take_along_dim(predictions.unsqueeze(2), closest.unsqueeze(-1), dim=3)
+    closeness = torch.exp(-(plans - chosen.squeeze(3)).square().sum(-1) / (2 * PROXIMITY_SIGMA**2))
+    any_real = neighbor_mask.any(dim=1)[:, None, None, None]
+    return torch.where(any_real, closeness, 0.0)
 
 
 @dataclass

@@ -8,6 +8,7 @@ cannot reach a model's output.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -115,6 +116,28 @@ def encode_interaction(
     tokens = torch.cat([ego.unsqueeze(1), agents], dim=1)
     padding = torch.cat([torch.zeros_like(neighbor_mask[:, :1]), ~neighbor_mask], dim=1)
     return transformer(tokens, src_key_padding_mask=padding)
+
+
+def linear_of_concat(layer: nn.Linear, first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
+    """`layer(torch.cat([first, second], -1))` for parts that broadcast against each other,
+    without building the broadcast concatenation.
+
+    Each part is multiplied by its own columns of the weight at its own shape, and the two
+    products are broadcast-added: when one part is shared along an axis (a scene's token
+    beside each of its candidates), its product is taken once instead of once per
+    candidate. The same map up to float summation order.
+    """
+    width = first.shape[-1]
+    return F.linear(first, layer.weight[:, :width], layer.bias) + F.linear(
+        second, layer.weight[:, width:]
+    )
+
+
+def mlp_of_concat(mlp: nn.Sequential, first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
+    """`mlp(torch.cat([first, second], -1))`, its first layer by `linear_of_concat`."""
+    first_layer = mlp[0]
+    assert isinstance(first_layer, nn.Linear)
+    return mlp[1:](linear_of_concat(first_layer, first, second))
 
 
 def zero_linear(inputs: int, outputs: int) -> nn.Linear:

@@ -15,11 +15,12 @@ sides differ in how the process's allocator keeps memory:
 - ours, no carried: ours with the frozen forecaster run in every step (what carrying
   its forecasts saves);
 - today: the same step with glibc's malloc left as it was, the frozen forecaster run
-  in every step, and the maxima over the neighbours (the CHOMP cost's worst neighbour,
-  DTPP's closest one) taken over a graph of every neighbour, as training ran before;
+  in every step, the maxima over the neighbours (the CHOMP cost's worst neighbour,
+  DTPP's closest one) taken over a graph of every neighbour, and DTPP's [token,
+  candidate] inputs concatenated at full size, as training ran before;
 - reference layout: every sample padded to 150 neighbours with every padded row run
-  through the LSTMs, as the reference authors' models compute, glibc's malloc and the
-  dense maxima as theirs.
+  through the LSTMs, as the reference authors' models compute, glibc's malloc and
+  today's operations as theirs.
 
 Batches are built before the clock starts: only forward + backward + step is timed, in
 wall-clock seconds and in the side's CPU seconds (both threads: the steadier figure on a
@@ -139,13 +140,20 @@ def dense_nearest_proximity(
     return torch.where(neighbor_mask[:, None, None, :, None], closeness, 0.0).amax(dim=3)
 
 
+def concatenated_mlp(mlp: nn.Sequential, first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
+    """`layers.mlp_of_concat` as today computes it: the broadcast concatenation built."""
+    shape = torch.broadcast_shapes(first.shape[:-1], second.shape[:-1])
+    return mlp(torch.cat([first.expand(*shape, -1), second.expand(*shape, -1)], dim=-1))
+
+
 @contextmanager
-def dense_maxima() -> Iterator[None]:
-    """Swap the maxima over neighbours found without gradient for today's dense ones."""
+def todays_operations() -> Iterator[None]:
+    """Swap in today's dense maxima over neighbours and concatenations while inside."""
     swaps = [
         (losses, "chomp_collision_costs", dense_chomp_costs),
         (dtpp, "chomp_collision_costs", dense_chomp_costs),
         (dtpp, "_nearest_proximity", dense_nearest_proximity),
+        (dtpp, "mlp_of_concat", concatenated_mlp),
     ]
     originals = [getattr(module, name) for module, name, _ in swaps]
     for module, name, dense in swaps:
@@ -201,17 +209,21 @@ class SideSpec:
     dense: bool  # the reference layout: 150 agents, every padded row through the LSTMs
     keeps_memory: bool  # training mode's allocator setting, as ours
     frozen_forecasts: bool  # batches carry a frozen stage's output, as ours
-    dense_maxima: bool  # maxima over neighbours through a graph of all of them, as today
+    todays_operations: bool  # dense maxima over neighbours and built concatenations
 
 
 SIDES = {
-    "ours": SideSpec(dense=False, keeps_memory=True, frozen_forecasts=True, dense_maxima=False),
-    "ours, no carried": SideSpec(
-        dense=False, keeps_memory=True, frozen_forecasts=False, dense_maxima=False
+    "ours": SideSpec(
+        dense=False, keeps_memory=True, frozen_forecasts=True, todays_operations=False
     ),
-    "today": SideSpec(dense=False, keeps_memory=False, frozen_forecasts=False, dense_maxima=True),
+    "ours, no carried": SideSpec(
+        dense=False, keeps_memory=True, frozen_forecasts=False, todays_operations=False
+    ),
+    "today": SideSpec(
+        dense=False, keeps_memory=False, frozen_forecasts=False, todays_operations=True
+    ),
     "reference layout": SideSpec(
-        dense=True, keeps_memory=False, frozen_forecasts=False, dense_maxima=True
+        dense=True, keeps_memory=False, frozen_forecasts=False, todays_operations=True
     ),
 }
 
@@ -243,8 +255,8 @@ class Side:
         with ExitStack() as stack:
             if self.spec.dense:
                 stack.enter_context(dense_encoders())
-            if self.spec.dense_maxima:
-                stack.enter_context(dense_maxima())
+            if self.spec.todays_operations:
+                stack.enter_context(todays_operations())
             yield
 
     def step(self, index: int, timed: bool) -> None:

@@ -133,7 +133,7 @@ def pretrain_on_samples(
     architecture: str,
     domain: str,
     train: SampleSet,
-    val: SampleSet,
+    val: SampleSet | None,
     out_dir: str | Path,
     *,
     epochs: int,
@@ -154,15 +154,19 @@ def pretrain_on_samples(
 
     `lr_schedule` replays a run: every stage trains as many epochs as its list holds,
     epoch e at rate `lr_schedule[stage][e - 1]`, and its plateau schedule is not
-    stepped (`epochs` and `stage_epochs` are then unused). `on_epoch(stage, epoch, lr)`
-    is told the rate each epoch trained at, after it.
+    stepped (`epochs` and `stage_epochs` are then unused). A replay chooses nothing, so
+    it may be given no `val`: no epoch is validated, and only the `interval`-th epochs
+    are kept (with no val metrics); the states trained are the same either way.
+    `on_epoch(stage, epoch, lr)` is told the rate each epoch trained at, after it.
     """
     for name, value in (("epochs", epochs), ("interval", interval), ("batch_size", batch_size)):
         if value < 1:
             raise InvalidParameterError(f"{name} must be at least 1, not {value}")
-    if len(train) == 0 or len(val) == 0:
+    if val is None and lr_schedule is None:
+        raise ValueError("only a replayed run (lr_schedule) can go without val")
+    if len(train) == 0 or (val is not None and len(val) == 0):
         raise InvalidParameterError(
-            f"domain '{domain}' has {len(train)} train and {len(val)} "
+            f"domain '{domain}' has {len(train)} train and {0 if val is None else len(val)} "
             "val samples; pre-merging needs both"
         )
     if not domain or domain == SHARED_DOMAIN:
@@ -194,8 +198,12 @@ def pretrain_on_samples(
         )
         # An earlier, frozen stage's output (or None): once per stage for val, and once
         # per train sample, the first time an epoch draws it.
-        val_forecasts = model.frozen_forecasts(
-            val, stage, batch_size=batch_size, max_neighbors=None, device=target
+        val_forecasts = (
+            None
+            if val is None
+            else model.frozen_forecasts(
+                val, stage, batch_size=batch_size, max_neighbors=None, device=target
+            )
         )
         train_forecasts = _DrawnForecasts(model, stage, train, batch_size, target)
         for epoch in bar:
@@ -215,11 +223,16 @@ def pretrain_on_samples(
                 target,
                 train_forecasts.of(drawn),
             )
+            if on_epoch is not None:
+                on_epoch(stage, epoch, epoch_lr)
+            if val is None:  # a replay: nothing to choose, nothing to validate
+                bar.set_postfix(loss=f"{train_loss:.4f}")
+                if epoch % interval == 0:
+                    members.append(_snapshot(model, stage, theta0, domain, "epoch", epoch, {}))
+                continue
             val_loss = _mean_loss(model, stage, val, batch_size, target, val_forecasts)
             if lr_schedule is None:
                 scheduler.step(val_loss)
-            if on_epoch is not None:
-                on_epoch(stage, epoch, epoch_lr)
             if final:
                 metrics = evaluate(
                     model,

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from immp_core import pretrain
 from immp_core.data.samples import SampleSet, concat
 from immp_core.errors import InvalidParameterError
 from immp_core.experiment.budget import Budget
@@ -21,7 +22,7 @@ CPU = torch.device("cpu")
 
 
 def trained(
-    samples: SampleSet, val: SampleSet, out: Path, **replay: object
+    samples: SampleSet, val: SampleSet | None, out: Path, **replay: object
 ) -> dict[tuple[str, int], float]:
     """A pre-merging run of THETA0's backbone into `out`; the rate of each (stage, epoch)."""
     rates: dict[tuple[str, int], float] = {}
@@ -104,3 +105,42 @@ def test_target_only_serves_the_replay_on_train_and_val(
     ).state_dict()
     assert same(chosen.state, unrefit)
     assert not same(refit, unrefit)
+
+
+def test_a_replay_without_val_trains_the_same_states_and_validates_nothing(
+    small_thor_splits: tuple[SampleSet, SampleSet], tmp_path: Path
+) -> None:
+    train, val = small_thor_splits
+    schedule = {"forecaster": [1e-3, 5e-4], "planner": [1e-3, 1e-3, 5e-4]}
+    with_val = trained(train, val, tmp_path / "with", lr_schedule=schedule)
+    without = trained(train, None, tmp_path / "without", lr_schedule=schedule)
+    assert with_val == without  # the same epochs at the same rates
+    for epoch in (1, 2, 3):
+        assert same(
+            state_of(tmp_path / "with", "epoch", epoch),
+            state_of(tmp_path / "without", "epoch", epoch),
+        )
+    replayed = load_pool(tmp_path / "without").members
+    assert {m.meta.selection for m in replayed} == {"epoch"}  # no best-on-val to keep
+    assert all(m.meta.metrics == {} for m in replayed)
+    with pytest.raises(ValueError, match="replayed run"):
+        trained(train, None, tmp_path / "unreplayed")
+
+
+def test_target_only_validates_its_first_run_only(
+    small_thor_splits: tuple[SampleSet, SampleSet], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The replay on train + val has nothing to choose: no pass over val is spent on it."""
+    train, val = small_thor_splits
+    passes: list[int] = []
+    for name in ("evaluate", "_mean_loss", "_stage_ade"):
+        original = getattr(pretrain, name)
+
+        def counted(*args: object, _original=original, **kwargs: object) -> object:
+            passes.append(1)
+            return _original(*args, **kwargs)
+
+        monkeypatch.setattr(pretrain, name, counted)
+    target_only(THETA0, train, val, seed=0, budget=BUDGET, device=CPU)
+    # The first run: each of the two stages' epochs, loss and ADE on val.
+    assert len(passes) == 2 * 2 * BUDGET.target_epochs

@@ -47,7 +47,7 @@ def _trained_from_theta0(
     theta0: Checkpoint,
     label: str,
     train: SampleSet,
-    val: SampleSet,
+    val: SampleSet | None,
     *,
     epochs: int,
     seed: int,
@@ -58,7 +58,7 @@ def _trained_from_theta0(
     on_epoch: Callable[[str, int, float], None] | None = None,
 ) -> Checkpoint:
     """The best-on-val ADE checkpoint of a pre-merging-style run from theta_0; with
-    `lr_schedule`, the last epoch of that replayed run instead."""
+    `lr_schedule`, the last epoch of that replayed run instead (`val` then may be None)."""
     last_stage = architecture_class(theta0.architecture).stages[-1]
     last_epoch = None if lr_schedule is None else len(lr_schedule[last_stage])
     with tempfile.TemporaryDirectory() as pool_dir:
@@ -112,7 +112,7 @@ def target_only(
         theta0,
         "target",
         concat([train, val]),
-        val,  # in-sample here: the replay chooses nothing
+        None,  # the replay chooses nothing: no epoch is validated
         epochs=budget.target_epochs,
         seed=seed,
         budget=budget,

@@ -27,7 +27,8 @@ wall-clock seconds and in the side's CPU seconds (both threads: the steadier fig
 loaded machine), with its minor page faults. FLOPs of one step are counted per side
 (torch's FlopCounterMode for the matrix products, the LSTMs from their shapes) and
 printed as GFLOP/s and as a fraction of the float32 matrix-product peak measured in the
-same run. The losses of all sides must agree. `--profile` prints torch.profiler's top
+same run. The losses of all sides must agree, over the steps and, with the gradients, at
+one shared state (the issue's 1e-5). `--profile` prints torch.profiler's top
 operators of ours and of today for every stage.
 Usage: python benchmarks/bench_train.py [--arch NAME] [--threads 2] [--device cuda] [--profile]
 """
@@ -275,6 +276,27 @@ class Side:
             self.faults += _minor_faults() - faults
         self.losses.append(float(loss.detach()))
 
+    def loss_and_gradients(self, index: int) -> tuple[float, torch.Tensor]:
+        """Loss and the stage's flattened gradients on batch `index` at one state every
+        side shares: theta_0 with the stage's parameters moved by seeded noise
+        (trained-looking, so no zero-started head hides a difference; a frozen stage stays
+        as its carried forecasts were made). The side's own state is put back afterwards."""
+        saved = {name: value.clone() for name, value in self.model.state_dict().items()}
+        generator = torch.Generator().manual_seed(0)
+        with torch.no_grad():
+            for parameter in (p for p in self.model.parameters() if p.requires_grad):
+                noise = torch.randn(parameter.shape, generator=generator)
+                parameter.add_(0.05 * noise.to(parameter.device))
+        with self.computed_as_side():
+            loss = self.model.loss(self.batches[index], self.stage)
+            loss.backward()
+        gradients = torch.cat(
+            [p.grad.flatten().cpu() for p in self.model.parameters() if p.grad is not None]
+        )
+        self.model.zero_grad(set_to_none=True)
+        self.model.load_state_dict(saved)
+        return float(loss.detach()), gradients
+
     def step_flops(self, index: int) -> int:
         """FLOPs of forward + backward on batch `index` (the optimiser step is not counted)."""
         lstm_flops = 0
@@ -324,7 +346,7 @@ def side_process(
     if setup.threads:
         torch.set_num_threads(setup.threads)
     side = Side(arch, stage, setup, spec)
-    conn.send(side.step_flops(0))
+    conn.send((side.step_flops(0), side.loss_and_gradients(0)))
     while (index := conn.recv()) is not None:
         side.step(index, timed=index >= warmup)
         conn.send(None)
@@ -367,7 +389,9 @@ def bench_stage(
         )
         worker.start()
         pipes[name], workers = parent, [*workers, worker]
-    flops = {name: pipe.recv() for name, pipe in pipes.items()}
+    flops, shared_state = {}, {}
+    for name, pipe in pipes.items():
+        flops[name], shared_state[name] = pipe.recv()
     for index in range(setup.count):
         for pipe in pipes.values():
             pipe.send(index)
@@ -394,6 +418,13 @@ def bench_stage(
         for a, b in zip(result[3], results["ours"][3], strict=True)
     )
     print(f"  largest loss difference between sides over all steps: {gap:.2e}")
+    loss, gradients = shared_state["ours"]
+    loss_gap = max(abs(other - loss) for other, _ in shared_state.values())
+    gradient_gap = max(float((other - gradients).abs().max()) for _, other in shared_state.values())
+    print(
+        f"  at one shared state (theta_0 + seeded noise, batch 0), largest difference from "
+        f"ours: loss {loss_gap:.2e}, gradients {gradient_gap:.2e} (the bar: 1e-5)"
+    )
     for name, pipe in pipes.items():
         wanted = profiled and name in ("ours", "today")
         pipe.send(wanted)

@@ -149,7 +149,8 @@ class ZooClient:
 
     def upload_dataset(self, table: str | Path | bytes, *, name: str, fps: float) -> dict[str, Any]:
         """Register a target recording: a CSV `frame,agent_id,x,y[,role]` (a path or its
-        bytes) whose `frame` counts at `fps` frames per second."""
+        bytes) whose `frame` counts at `fps` readings per second (a frame rate, or 1 for
+        timestamps in seconds); `agent_id` may be any label."""
         if isinstance(table, bytes):
             filename, data = f"{name}.csv", table
         else:

@@ -158,7 +158,12 @@ def register(subparsers: Any) -> None:
     upload = _remote(datasets.add_parser("upload", help="upload a CSV frame,agent_id,x,y[,role]"))
     upload.add_argument("file", type=Path)
     upload.add_argument("--name", required=True)
-    upload.add_argument("--fps", type=float, required=True, help="frame rate of `frame`")
+    upload.add_argument(
+        "--fps",
+        type=float,
+        required=True,
+        help="readings of `frame` per second (1 for timestamps in seconds)",
+    )
     upload.set_defaults(handler=dataset_upload)
 
     jobs = _verbs(subparsers, "job", "merge jobs on a server")

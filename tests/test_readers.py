@@ -369,9 +369,6 @@ VALUE_CASES = [
     ("x-inf", _set(8, "x", "inf"), 8, "x", "not a finite number: 'inf'"),
     ("y-minus-infinity", _set(9, "y", "-Infinity"), 9, "y", "not a finite number"),
     ("x-overflow", _set(9, "x", "1e999"), 9, "x", "not a finite number"),
-    ("agent-fractional", _set(5, "agent", "1.5"), 5, "agent", "not an integer: '1.5'"),
-    ("agent-not-a-number", _set(5, "agent", "bob"), 5, "agent", "not a number: 'bob'"),
-    ("agent-nan", _set(5, "agent", "nan"), 5, "agent", "not a finite number"),
     # Two problems: the earlier line is reported even though its column comes later.
     (
         "earliest-line-wins",
@@ -383,12 +380,21 @@ VALUE_CASES = [
 ]
 
 
-@pytest.mark.parametrize("fmt", FORMATS, ids=lambda fmt: fmt.name)
-@pytest.mark.parametrize(
-    ("case", "change", "row", "column", "message"),
-    VALUE_CASES,
-    ids=[case[0] for case in VALUE_CASES],
-)
+# The recorded formats number their agents; the upload table takes any label
+# (tests/test_table_clock_and_labels.py).
+NUMBERED_AGENT_CASES = [
+    ("agent-fractional", _set(5, "agent", "1.5"), 5, "agent", "not an integer: '1.5'"),
+    ("agent-not-a-number", _set(5, "agent", "bob"), 5, "agent", "not a number: 'bob'"),
+    ("agent-nan", _set(5, "agent", "nan"), 5, "agent", "not a finite number"),
+]
+BAD_VALUES = [
+    pytest.param(fmt, *case, id=f"{case[0]}-{fmt.name}")
+    for fmt in FORMATS
+    for case in VALUE_CASES + (NUMBERED_AGENT_CASES if fmt.name != "table" else [])
+]
+
+
+@pytest.mark.parametrize(("fmt", "case", "change", "row", "column", "message"), BAD_VALUES)
 def test_bad_value(
     fmt: Format,
     case: str,
@@ -406,7 +412,8 @@ def test_bad_value(
     assert f":{fmt.line(row)}: field '{getattr(fmt, column)}'" in str(error)
 
 
-@pytest.mark.parametrize("fmt", [f for f in FORMATS if f.name != "thor"], ids=lambda f: f.name)
+# The upload table's frame is any clock reading (tests/test_table_clock_and_labels.py).
+@pytest.mark.parametrize("fmt", [BY_NAME["ethucy"], BY_NAME["sit"]], ids=lambda f: f.name)
 def test_fractional_frame(fmt: Format, tmp_path: Path) -> None:
     rows = fmt.rows()
     _set(4, "time", "3.5")(fmt, rows)

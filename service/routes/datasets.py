@@ -19,7 +19,13 @@ router = APIRouter(tags=["datasets"])
 
 @router.post("/datasets", status_code=status.HTTP_201_CREATED)
 def upload_dataset(
-    file: Annotated[UploadFile, File(description="CSV with columns frame,agent_id,x,y[,role]")],
+    file: Annotated[
+        UploadFile,
+        File(
+            description="CSV with columns frame,agent_id,x,y[,role]: frame any clock reading "
+            "(t = frame / fps), agent_id any label"
+        ),
+    ],
     name: Annotated[
         str,
         Form(
@@ -30,7 +36,8 @@ def upload_dataset(
     fps: Annotated[
         float,
         Form(
-            description="frame rate of the `frame` column (422 `invalid_fps` unless positive)",
+            description="readings of the `frame` column per second: the frame rate, or 1 for "
+            "timestamps in seconds (422 `invalid_fps` unless positive)",
             json_schema_extra={"exclusiveMinimum": 0},
         ),
     ],

@@ -33,12 +33,12 @@ MIN_ROWS = OBS_STEPS + PRED_STEPS
 # Integers written with a decimal point ("17.0") go through float64, exact only below 2^53.
 _EXACT_FLOAT_INTEGER = 2.0**53
 
-Kind = Literal["int", "float"]
+Kind = Literal["int", "float", "label"]
 TextKind = Kind | Literal["text"]
 # Longer text fields are cut to this many characters by the quick parser: no text value
 # it is asked for (a role) is that long, so a cut one is never accepted by mistake.
 _TEXT_CHARACTERS = 16
-_QUICK_DTYPES = {"int": "i8", "float": "f8", "text": f"U{_TEXT_CHARACTERS}"}
+_QUICK_DTYPES = {"int": "i8", "label": "i8", "float": "f8", "text": f"U{_TEXT_CHARACTERS}"}
 
 
 @contextmanager
@@ -131,8 +131,9 @@ def quick_csv_columns(
 
     The quick path for large uploads: no Python object per row or field. `header` is the
     file's first line, split; every other line is a record of exactly those columns, each
-    column parsed as its kind: "int" a plain decimal integer (int64), "float" a decimal
-    number (float64, possibly not finite), "text" the raw field (not stripped). Whatever
+    column parsed as its kind: "int" (and "label") a plain decimal integer (int64),
+    "float" a decimal number (float64, possibly not finite), "text" the raw field (not
+    stripped). Whatever
     the parser does not take (quotes, a field too few or too many, a blank line with
     spaces, an integral float such as "12.0" in an int column, an empty or bad value)
     gives None: the caller then reads the file with the strict parser, which accepts it
@@ -206,12 +207,13 @@ class Rows:
         return DataFormatError(message, file=self.file, line=int(self.lines[row]), field=column)
 
     def convert(self, kinds: Mapping[str, Kind]) -> dict[str, np.ndarray]:
-        """Columns as int64 / finite float64 arrays; the earliest bad line of any is an error."""
+        """Columns as int64 / finite float64 arrays (a "label" column: int64 agent ids, see
+        `_to_labels`); the earliest bad line of any is an error."""
         converted: dict[str, np.ndarray] = {}
         first: tuple[int, int, str, str] | None = None  # (row, column order, column, message)
         for order, (column, kind) in enumerate(kinds.items()):
             values = self.values[self.columns.index(column)]
-            result = _to_int(values) if kind == "int" else _to_float(values)
+            result = _CONVERTERS[kind](values)
             if isinstance(result, _Problem):
                 if first is None or (result.row, order) < first[:2]:
                     first = (result.row, order, column, result.message)
@@ -232,13 +234,15 @@ class Rows:
         raise self.error(
             row,
             agent_column,
-            f"duplicate row for agent {int(agent[row])} at {time_column} "
-            f"{self.values[self.columns.index(time_column)][row]}: "
-            f"already on line {int(self.lines[twin])}",
+            f"duplicate row for agent {self._field(agent_column, row)} at {time_column} "
+            f"{self._field(time_column, row)}: already on line {int(self.lines[twin])}",
         )
 
+    def _field(self, column: str, row: int) -> str:
+        return self.values[self.columns.index(column)][row]
+
     def robot_ids(
-        self, agent: np.ndarray, is_robot: np.ndarray, role_column: str
+        self, agent_column: str, agent: np.ndarray, is_robot: np.ndarray, role_column: str
     ) -> frozenset[int]:
         """Agents marked robot; an agent whose role changes between rows is an error."""
         change = first_role_change(agent, is_robot)
@@ -248,8 +252,9 @@ class Rows:
             raise self.error(
                 row,
                 role_column,
-                f"agent {int(agent[row])} is {str(roles[row])!r} here but {str(roles[first])!r} "
-                f"on line {int(self.lines[first])}: an agent cannot change between robot and human",
+                f"agent {self._field(agent_column, row)} is {str(roles[row])!r} here but "
+                f"{str(roles[first])!r} on line {int(self.lines[first])}: an agent cannot "
+                "change between robot and human",
             )
         return frozenset(int(a) for a in np.unique(agent[is_robot]))
 
@@ -338,3 +343,18 @@ def _to_int(values: tuple[str, ...]) -> np.ndarray | _Problem:
         reason = "not an integer" if fractional[row] else "integer out of range"
         return _Problem(row, f"{reason}: {values[row]!r}")
     return numbers.astype(np.int64)
+
+
+def _to_labels(values: tuple[str, ...]) -> np.ndarray | _Problem:
+    """Agent ids: integers as numbers ("7" and "7.0" are one agent); a column with any
+    other label ("ped_7") as text, each distinct label numbered in sorted order."""
+    numbers = _to_int(values)
+    if not isinstance(numbers, _Problem):
+        return numbers
+    if "" in values:
+        return _Problem(values.index(""), "empty value")
+    _, codes = np.unique(np.array(values, dtype=str), return_inverse=True)
+    return codes.astype(np.int64)
+
+
+_CONVERTERS = {"int": _to_int, "float": _to_float, "label": _to_labels}

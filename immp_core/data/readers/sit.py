@@ -19,7 +19,7 @@ def read_sit(path: str | Path) -> Tracks:
     # Yaw is unused, but a non-number there still means a broken file.
     values = rows.convert({"frame": "int", "id": "int", "x": "float", "y": "float", "yaw": "float"})
     rows.check_unique("frame", values["frame"], "id", values["id"])
-    robot_ids = rows.robot_ids(values["id"], rows.text("class") == ROBOT_CLASS, "class")
+    robot_ids = rows.robot_ids("id", values["id"], rows.text("class") == ROBOT_CLASS, "class")
     rows.check_enough()
     return Tracks(
         values["id"],

@@ -3,8 +3,11 @@
 Columns may come in any order. Any other column is rejected rather than ignored, so a
 misspelt `role` cannot silently turn every agent into a human. Header names are exact
 (lower case). `role` is `robot` or `human`; without the column every agent is human.
-Frames are integers (integral floats such as `12.0` are accepted); t = frame / fps.
-Coordinates are metres within +-MAX_COORDINATE.
+`frame` is any clock reading, t = frame / fps: frame numbers (`12`, `12.0`) at the
+recording's frame rate, or timestamps on an irregular clock (seconds with fps 1,
+milliseconds with fps 1000); `to_grid` resamples either. `agent_id` is any label: integers
+are compared as numbers, any other labels (`ped_7`) as text. Coordinates are metres within
++-MAX_COORDINATE.
 
 A well-formed table (the common large upload) is parsed in one pass of numpy's C
 parser; any other goes through the strict line-by-line reader, which reads it the same
@@ -36,7 +39,12 @@ from immp_core.errors import DataFormatError
 REQUIRED_COLUMNS = ("frame", "agent_id", "x", "y")
 ROLE_COLUMN = "role"
 ROLES = ("robot", "human")
-NUMERIC_COLUMNS: dict[str, Kind] = {"frame": "int", "agent_id": "int", "x": "float", "y": "float"}
+NUMERIC_COLUMNS: dict[str, Kind] = {
+    "frame": "float",
+    "agent_id": "label",
+    "x": "float",
+    "y": "float",
+}
 
 
 def read_table(source: str | Path | bytes, fps: float, name: str) -> Tracks:
@@ -75,7 +83,7 @@ def _strict_tracks(text: str, fps: float, name: str) -> Tracks:
             raise rows.error(
                 row, ROLE_COLUMN, f"unknown role {str(roles[row])!r} (expected 'robot' or 'human')"
             )
-        robot_ids = rows.robot_ids(values["agent_id"], roles == "robot", ROLE_COLUMN)
+        robot_ids = rows.robot_ids("agent_id", values["agent_id"], roles == "robot", ROLE_COLUMN)
     rows.check_enough()
     return Tracks(
         values["agent_id"], values["frame"] / fps, values["x"], values["y"], robot_ids, name
@@ -99,6 +107,8 @@ def _quick_tracks(text: str, fps: float, name: str) -> Tracks | None:
     for column in ("x", "y"):
         if not (np.abs(values[column]) <= MAX_COORDINATE).all():  # NaN too
             return None
+    if not np.isfinite(values["frame"]).all():
+        return None
     if first_repeat(values["frame"], values["agent_id"]) is not None:
         return None
     robot_ids: frozenset[int] = frozenset()

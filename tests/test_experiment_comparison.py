@@ -54,6 +54,18 @@ def test_the_bar_needs_five_percent_the_best_x1_row_and_three_seeds(tmp_path: Pa
     assert bar_verdict(load_setting(one_seed)).endswith("bar met on fewer than 3 seeds")
 
 
+def test_the_verdict_gives_the_ranking_summed_and_per_member(tmp_path: Path) -> None:
+    folder = _folder(tmp_path, "thor", {"immp_finetune": (0.4, 1)}, 1)
+    setting = load_setting(folder)
+    setting.payload["source_ranking"] = [
+        {"method": "immp", "seed": 0, "spearman": 0.5, "spearman_per_member": -0.25},
+        {"method": "immp_model", "seed": 0, "spearman": 0.9, "spearman_per_member": 0.9},
+    ]
+    assert "source ranking Spearman 0.50 (per member -0.25)" in bar_verdict(setting)
+    setting.payload["source_ranking"][0]["spearman_per_member"] = None
+    assert "source ranking Spearman 0.50: " in bar_verdict(setting)
+
+
 def test_the_command_writes_the_table_and_the_plot(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -53,3 +53,38 @@ def test_weights_are_summed_per_source_group_and_stage() -> None:
     assert ranking["component_spearman"]["forecaster"] == pytest.approx(1.5 / math.sqrt(3))
     reversed_ade = source_ranking(weights, {"a": 0.7, "b": 0.6, "c": 0.5}, "planner")
     assert reversed_ade["spearman"] == pytest.approx(-1.0)
+
+
+def test_the_weight_per_member_does_not_count_checkpoints() -> None:
+    # The uniform start over a pool where sources hold 3, 2 and 1 distinct checkpoints:
+    # the sums rank the sources by their counts, the weight per member cannot rank them.
+    uniform = {
+        label: {"ego": 1 / 6, "surr": 1 / 6}
+        for label in ("a/best_ade", "a/epoch@3", "a/epoch@6", "b/best_ade", "b/epoch@3", "c/x")
+    }
+    ranking = source_ranking(uniform, {"a": 0.5, "b": 0.6, "c": 0.7}, "planner")
+    assert ranking["spearman"] == pytest.approx(1.0)
+    assert ranking["weight_per_member"] == pytest.approx({"a": 1 / 3, "b": 1 / 3, "c": 1 / 3})
+    assert ranking["spearman_per_member"] is None
+    # Learned: c's one checkpoint carries the most weight, a's three the least each.
+    learned = {**uniform, "c/x": {"ego": 0.5, "surr": 0.1}}
+    learned.update({f"a/{n}": {"ego": 0.1, "surr": 0.05} for n in ("best_ade", "epoch@3")})
+    learned["a/epoch@6"] = {"ego": 0.1, "surr": 0.05}
+    ranking = source_ranking(learned, {"a": 0.5, "b": 0.6, "c": 0.7}, "planner")
+    assert ranking["total_weight"]["a"] == pytest.approx(0.45)
+    assert ranking["weight_per_member"] == pytest.approx({"a": 0.15, "b": 1 / 3, "c": 0.6})
+    assert ranking["spearman_per_member"] == pytest.approx(-1.0)
+
+
+def test_the_weight_per_member_averages_each_stage_over_its_own_checkpoints() -> None:
+    # GameTheoretic: a source's forecaster checkpoints and planner checkpoints are averaged
+    # apart, then added, so two forecasters and one planner count as one of each.
+    weights = {
+        "a/best_ade": {"ego": 0.2, "surr": 0.2},
+        "a/forecaster/best_ade": {"forecaster/surr": 0.3},
+        "a/forecaster/epoch@3": {"forecaster/surr": 0.1},
+        "b/best_ade": {"ego": 0.1, "surr": 0.1},
+        "b/forecaster/best_ade": {"forecaster/surr": 0.1},
+    }
+    ranking = source_ranking(weights, {"a": 0.5, "b": 0.6}, "planner")
+    assert ranking["weight_per_member"] == pytest.approx({"a": 0.4 + 0.2, "b": 0.2 + 0.1})

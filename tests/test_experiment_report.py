@@ -107,6 +107,8 @@ def test_reports_rank_the_sources_by_summed_weight_beside_zero_shot_val_ade(
     assert "| Source | Zero-shot val ADE ↓ | Σw seed 0 | Σw seed 1 |" in table
     assert "| thor | 0.4000 | 0.600 | 0.100 |" in table
     assert "seed 0 1.00, seed 1 -1.00; mean 0.00." in table
+    # One checkpoint per source here, so per member ranks as the sums do.
+    assert "not favoured; undefined at the uniform start): seed 0 1.00, seed 1 -1.00" in table
     out = tmp_path / "ranking.png"
     plot_source_ranking(rankings[0], out, "test")
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -44,6 +44,31 @@ def test_ranking_of_an_experiment_folder_uses_target_val(
     assert (tmp_path / "ranking.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_ranking_without_a_pool_uses_the_scores_the_run_recorded(tmp_path: Path) -> None:
+    # No pool on disk: each seed's sources are ranked by that seed's recorded zero-shot
+    # val ADE (a pool per seed: seed 1's order is the reverse of seed 0's).
+    result = ExperimentResult("thor", "dipp", [0, 1], list(SOURCES), [], Budget())
+    result.source_val_ade_per_seed = {0: {"eth": 0.5, "hotel": 0.6}, 1: {"eth": 0.7, "hotel": 0.6}}
+    result.source_val_ade = result.source_val_ade_per_seed[0]
+    metrics = {"ade": 0.5, "fde": 1.0, "cr": 0.0, "mr": 0.1, "jerk": 0.1}
+    weights = {
+        "eth/best_ade": {"ego": 0.3},
+        "eth/epoch@3": {"ego": 0.3},
+        "hotel/best_ade": {"ego": 0.4},
+    }
+    for seed in (0, 1):
+        result.runs.append(MethodRun("immp", "IMMP", seed, metrics, 1, 1.0, weights))
+    write_reports(result, tmp_path, command="immp experiment", wall_seconds=1)
+
+    assert main(["ranking", "--results", str(tmp_path)]) == 0
+    written = json.loads((tmp_path / "ranking.json").read_text())
+    assert written["source_val_ade"] == {"eth": 0.5, "hotel": 0.6}
+    seed0, seed1 = written["source_ranking"]
+    # eth's two checkpoints sum to more than hotel's one, yet weigh less each.
+    assert (seed0["spearman"], seed0["spearman_per_member"]) == (1.0, -1.0)
+    assert (seed1["spearman"], seed1["spearman_per_member"]) == (-1.0, 1.0)
+
+
 def test_ranking_names_the_missing_results(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

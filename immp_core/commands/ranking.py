@@ -1,7 +1,10 @@
-"""`immp ranking`: the paper's Fig. 3 for a finished `immp experiment` folder and its pool.
+"""`immp ranking`: the paper's Fig. 3 for a finished `immp experiment` folder.
 
-Each source's best-ADE checkpoint is evaluated on the target VAL split and set against
-the learned weights results.json holds; writes ranking.json and ranking.png there.
+The learned weights results.json holds are set against each source's zero-shot target
+VAL ADE: with `--pool-dir`, its best-ADE checkpoint evaluated afresh; without, the
+figures the run itself recorded per seed (`source_val_ade_per_seed`, in folders made
+since it was added; older ones need their pool, by default RESULTS/pool). Writes
+ranking.json and ranking.png there.
 """
 
 from __future__ import annotations
@@ -25,7 +28,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "ranking", help="IMMP's weights per source vs zero-shot target val ADE (Fig. 3)"
     )
     parser.add_argument("--results", type=Path, required=True, help="an immp experiment --out")
-    parser.add_argument("--pool-dir", type=Path, help="its pool (default RESULTS/pool)")
+    parser.add_argument(
+        "--pool-dir",
+        type=Path,
+        help="its pool, to score the sources afresh (default: the run's recorded scores, "
+        "else RESULTS/pool)",
+    )
     parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if any)")
     parser.set_defaults(handler=ranking)
 
@@ -39,15 +47,23 @@ def ranking(args: argparse.Namespace) -> int:
     if not any(run.weights for run in runs):
         raise InvalidParameterError(f"--results: {path} holds no run with learned weights")
     architecture, target = payload["architecture"], payload["target"]
-    best = load_pool(
-        args.pool_dir or args.results / "pool", domains=payload["sources"], selections=["best_ade"]
-    ).last_stage_members()
-    val_ade = zero_shot_val_ade(
-        best,
-        {"val": load_split(target, "val")},
-        resolve_device(args.device),
-    )
-    rankings = source_rankings(runs, {run.seed: val_ade for run in runs}, architecture)
+    recorded = payload.get("source_val_ade_per_seed")
+    if args.pool_dir is None and recorded:
+        per_seed = {int(seed): scores for seed, scores in recorded.items()}
+        val_ade = per_seed[min(per_seed)]
+    else:
+        best = load_pool(
+            args.pool_dir or args.results / "pool",
+            domains=payload["sources"],
+            selections=["best_ade"],
+        ).last_stage_members()
+        val_ade = zero_shot_val_ade(
+            best,
+            {"val": load_split(target, "val")},
+            resolve_device(args.device),
+        )
+        per_seed = {run.seed: val_ade for run in runs}
+    rankings = source_rankings(runs, per_seed, architecture)
     (args.results / "ranking.json").write_text(
         json.dumps({"source_val_ade": val_ade, "source_ranking": rankings}, indent=1)
     )

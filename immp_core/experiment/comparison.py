@@ -50,12 +50,14 @@ class Setting:
             text += ", a pool per seed"
         return text
 
-    def spearman(self) -> float | None:
-        """Mean Spearman rho of module-level IMMP's summed weights over seeds (Fig. 3)."""
+    def spearman(self, key: str = "spearman") -> float | None:
+        """Mean Spearman rho of module-level IMMP's summed weights over seeds (Fig. 3);
+        `key="spearman_per_member"`: of its weight per member (rankings made before it
+        have none)."""
         rhos = [
-            r["spearman"]
+            r[key]
             for r in self.payload.get("source_ranking", [])
-            if r["method"] == "immp" and r["spearman"] is not None
+            if r["method"] == "immp" and r.get(key) is not None
         ]
         return float(np.mean(rhos)) if rhos else None
 
@@ -108,6 +110,9 @@ def bar_verdict(setting: Setting) -> str:
     rho = setting.spearman()
     if rho is not None:
         text += f"; source ranking Spearman {rho:.2f}"
+        per_member = setting.spearman("spearman_per_member")
+        if per_member is not None:
+            text += f" (per member {per_member:.2f})"
     if not met:
         return text + ": **bar missed**"
     if len(setting.payload["seeds"]) < BAR_SEEDS:

@@ -4,6 +4,12 @@ The paper's Fig. 3: the merge weights summed per source domain are larger for th
 whose planners already do well on the target. Here each source's zero-shot score is the
 target VAL plan ADE of its best-ADE checkpoint (never the test split), and the agreement
 is Spearman's rank correlation between "higher summed weight" and "lower zero-shot ADE".
+
+A sum also counts checkpoints: a pool stores each distinct checkpoint once, so one source
+may hold 4 and another 8, and even the uniform start (1/|P| each) ranks them by that
+count. So each ranking also gives the weight per member: each stage's summed weight over
+the source's checkpoints of that stage, divided by their number, added over the stages.
+It is equal for every source at the uniform start, and ranks only what the merge learned.
 """
 
 from __future__ import annotations
@@ -71,11 +77,36 @@ def summed_weights(weights: Mapping[str, Mapping[str, float]]) -> dict[str, dict
     return sums
 
 
+def _stage_of(group: str, last_stage: str) -> str:
+    stage, sep, _ = group.partition("/")
+    return stage if sep else last_stage
+
+
+def weight_per_member(
+    weights: Mapping[str, Mapping[str, float]], last_stage: str
+) -> dict[str, float]:
+    """source -> the sum over stages of that stage's mean total weight per checkpoint."""
+    totals: dict[tuple[str, str], float] = {}
+    members: dict[tuple[str, str], int] = {}
+    for label, row in weights.items():
+        for stage in {_stage_of(group, last_stage) for group in row}:
+            key = (source_of(label), stage)
+            members[key] = members.get(key, 0) + 1
+            totals[key] = totals.get(key, 0.0) + sum(
+                value for group, value in row.items() if _stage_of(group, last_stage) == stage
+            )
+    per_member: dict[str, float] = {}
+    for (source, stage), total in totals.items():
+        per_member[source] = per_member.get(source, 0.0) + total / members[(source, stage)]
+    return per_member
+
+
 def source_ranking(
     weights: Mapping[str, Mapping[str, float]], val_ade: Mapping[str, float], last_stage: str
 ) -> dict[str, Any]:
     """Summed weights per source and group, per component and in total, and Spearman's rho
-    between each source's summed weight and its negated zero-shot val ADE.
+    between each source's summed weight and its negated zero-shot val ADE; the same rho
+    for the weight per member (`weight_per_member`), which member counts do not sway.
 
     A weight column "<stage>/<group>" belongs to that earlier stage (a GameTheoretic
     forecaster), a plain one to `last_stage`. rho is over the sources both sides know.
@@ -86,16 +117,18 @@ def source_ranking(
     components: dict[str, dict[str, float]] = {}
     for source, groups in per_group.items():
         for group, value in groups.items():
-            stage, sep, _ = group.partition("/")
-            per_source = components.setdefault(stage if sep else last_stage, {})
+            per_source = components.setdefault(_stage_of(group, last_stage), {})
             per_source[source] = per_source.get(source, 0.0) + value
     total = {source: float(sum(groups.values())) for source, groups in per_group.items()}
+    per_member = weight_per_member(weights, last_stage)
     return {
         "summed_weights": per_group,
         "total_weight": total,
         "component_weight": components,
         "val_ade": {source: float(val_ade[source]) for source in ranked},
         "spearman": spearman([total[s] for s in ranked], negated_ade),
+        "weight_per_member": per_member,
+        "spearman_per_member": spearman([per_member[s] for s in ranked], negated_ade),
         "component_spearman": {
             stage: spearman([sums.get(s, 0.0) for s in ranked], negated_ade)
             for stage, sums in components.items()

@@ -73,7 +73,6 @@ def ranking_lines(rankings: list[dict[str, Any]], val_ade: Mapping[str, float]) 
     if not runs or not val_ade:
         return []
     shared = all(r["val_ade"] == runs[0]["val_ade"] for r in runs)
-    rhos = [r["spearman"] for r in runs if r["spearman"] is not None]
     columns = " | ".join(f"Σw seed {r['seed']}" for r in runs)
     lines = [
         "## Source ranking (the paper's Fig. 3)",
@@ -91,13 +90,26 @@ def ranking_lines(rankings: list[dict[str, Any]], val_ade: Mapping[str, float]) 
             for r in runs
         )
         lines.append(f"| {source} | {val_ade[source]:.4f} | {weights} |")
-    per_seed = ", ".join(
-        f"seed {r['seed']} " + ("undefined" if r["spearman"] is None else f"{r['spearman']:.2f}")
-        for r in runs
-    )
-    mean = f"; mean {np.mean(rhos):.2f}" if rhos else ""
-    lines += ["", f"Spearman rho (higher Σw vs lower zero-shot val ADE): {per_seed}{mean}.", ""]
+    lines += [
+        "",
+        f"Spearman rho (higher Σw vs lower zero-shot val ADE): {_rhos_text(runs, 'spearman')}.",
+        "",
+        "Per member (each stage's weight averaged over the source's checkpoints, so a source "
+        "holding more distinct checkpoints is not favoured; undefined at the uniform start): "
+        f"{_rhos_text(runs, 'spearman_per_member')}.",
+        "",
+    ]
     return lines
+
+
+def _rhos_text(runs: Sequence[Mapping[str, Any]], key: str) -> str:
+    rhos = [r.get(key) for r in runs]
+    per_seed = ", ".join(
+        f"seed {r['seed']} " + ("undefined" if rho is None else f"{rho:.2f}")
+        for r, rho in zip(runs, rhos, strict=True)
+    )
+    defined = [rho for rho in rhos if rho is not None]
+    return per_seed + (f"; mean {np.mean(defined):.2f}" if defined else "")
 
 
 def choice_lines(runs: Sequence[MethodRun]) -> list[str]:

@@ -44,6 +44,50 @@ def _evaluation(metrics: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return {"target_test": {"samples": metrics.get("samples"), "planners": planners}}
 
 
+# The alternatives a verdict sets the merged planner against, as the job's `change_vs`
+# names them, and how the card says them.
+VERDICT_ALTERNATIVES = {
+    "constant_velocity": "constant velocity",
+    "best_member": "the pool's best member (chosen on val)",
+    "merged_before_finetune": "the merge before its fine-tune",
+}
+
+
+def merge_verdict(metrics: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Per split: the merged ADE's change against each alternative (negative: the merge
+    is better), and whether the merged planner trained on that split."""
+    verdict = {}
+    for split in SPLITS:
+        block = metrics.get(split)
+        if not isinstance(block, dict) or not isinstance(block.get("change_vs"), dict):
+            continue
+        verdict[split] = {
+            "samples": block.get("samples"),
+            "held_out": "merged" not in block.get("in_sample", []),
+            "ade_change_vs": {
+                name: block["change_vs"][name]
+                for name in VERDICT_ALTERNATIVES
+                if block["change_vs"].get(name) is not None
+            },
+        }
+    return verdict
+
+
+def verdict_lines(card: dict[str, Any]) -> list[str]:
+    """One sentence per split: how the merged planner's ADE compares with each alternative."""
+    lines = []
+    for split, block in card["verdict"].items():
+        changes = [
+            f"{abs(change) * 100:.1f} % {'below' if change < 0 else 'above'} "
+            f"{VERDICT_ALTERNATIVES[name]}"
+            for name, change in block["ade_change_vs"].items()
+        ]
+        where = f"On target {split.removeprefix('target_')} ({block['samples']} windows"
+        where += ")" if block["held_out"] else "; not held out: the merged planner trained on it)"
+        lines.append(f"- {where}, the merged planner's ADE is " + ", ".join(changes) + ".")
+    return lines
+
+
 def _best_member(metrics: dict[str, Any]) -> dict[str, Any] | None:
     best = metrics.get("best_member") or metrics.get("best_single")
     if not isinstance(best, dict):
@@ -134,6 +178,7 @@ def model_card(store: MetadataStore, model: ModelRecord) -> dict[str, Any]:
         "members": members,
         "weights": _weights(model, members),
         "evaluation": _evaluation(model.metrics),
+        "verdict": merge_verdict(model.metrics),
         "best_member": _best_member(model.metrics),
         "target": _target(store, model.lineage.get("target_dataset_id")),
     }
@@ -227,6 +272,8 @@ def card_markdown(card: dict[str, Any]) -> str:
         parts.append("None: a closed-form merge.")
     else:
         parts.append(_md_table(["member", *card["weights"]["groups"]], weight_rows(card)))
+    parts += ["", "## Did the merge help?", ""]
+    parts += verdict_lines(card) or ["Not recorded: the job evaluated no alternative."]
     parts += ["", "## Evaluation on the target", ""]
     if best is not None:
         parts += [f"Best member: {best.get('label')} ({best.get('rule')}).", ""]

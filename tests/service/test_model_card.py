@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from service.cards import UNRECORDED
+from service.cards import UNRECORDED, merge_verdict, verdict_lines
 
 
 @pytest.fixture(scope="module")
@@ -76,3 +76,59 @@ def test_admin_page_shows_the_card(module_service_env, model) -> None:
     assert r.status_code == 200, r.text
     assert "Model card of" in r.text and "<svg" in r.text
     assert "Data: provenance and licence" in r.text and "thor1" in r.text
+
+
+def test_the_card_says_whether_the_merge_helped(module_service_env, model) -> None:
+    env = module_service_env
+    body = card(env, model["id"]).json()
+    for split in ("target_val", "target_test"):
+        recorded = model["metrics"][split]
+        verdict = body["verdict"][split]
+        assert verdict["samples"] == recorded["samples"] > 0
+        assert verdict["held_out"] == ("merged" not in recorded["in_sample"])
+        change = recorded["change_vs"]["constant_velocity"]
+        merged, cv = recorded["merged"]["ade"], recorded["constant_velocity"]["ade"]
+        assert change == pytest.approx(merged / cv - 1)
+        assert verdict["ade_change_vs"]["constant_velocity"] == change
+        assert verdict["ade_change_vs"]["best_member"] == recorded["change_vs"]["best_member"]
+    assert body["verdict"]["target_test"]["held_out"] is True
+    text = card(env, model["id"], format="markdown").text
+    test = body["verdict"]["target_test"]
+    change = test["ade_change_vs"]["constant_velocity"]
+    sentence = (
+        f"- On target test ({test['samples']} windows), the merged planner's ADE is "
+        f"{abs(change) * 100:.1f} % {'below' if change < 0 else 'above'} constant velocity, "
+    )
+    assert "## Did the merge help?" in text and sentence in text
+
+
+def test_a_verdict_on_a_split_the_refit_trained_on_says_so() -> None:
+    metrics = {
+        "target_val": {
+            "samples": 40,
+            "in_sample": ["merged"],
+            "change_vs": {"constant_velocity": -0.2, "best_member": 0.05, "unknown": 1.0},
+        },
+        "target_test": {
+            "samples": 30,
+            "in_sample": [],
+            "change_vs": {"constant_velocity": 0.031, "best_member": None},
+        },
+    }
+    verdict = merge_verdict(metrics)
+    assert verdict["target_val"]["held_out"] is False
+    assert verdict["target_val"]["ade_change_vs"] == {
+        "constant_velocity": -0.2,
+        "best_member": 0.05,
+    }
+    assert verdict["target_test"] == {
+        "samples": 30,
+        "held_out": True,
+        "ade_change_vs": {"constant_velocity": 0.031},
+    }
+    assert verdict_lines({"verdict": verdict}) == [
+        "- On target val (40 windows; not held out: the merged planner trained on it), the "
+        "merged planner's ADE is 20.0 % below constant velocity, 5.0 % above the pool's best "
+        "member (chosen on val).",
+        "- On target test (30 windows), the merged planner's ADE is 3.1 % above constant velocity.",
+    ]

@@ -6,7 +6,9 @@ left out) or taken from `--pool DIR`, pushed over `POST /checkpoints` to a fresh
 `immp serve`, and the site's raw recording is uploaded over `POST /datasets` the way a
 robot team would have it: at its raw frame rate (ETH-UCY frame numbers count at 25 fps),
 in its own world frame (a coordinate and a frame offset) and with points missing
-(a seeded share of rows dropped). One `POST /merge-jobs` with the API defaults follows.
+(a seeded share of rows dropped). `--clock seconds` uploads it as a tracker's log
+instead: timestamps in seconds (fps 1) and agents under text labels (`ped-<id>`), which
+read as the same windows. One `POST /merge-jobs` with the API defaults follows.
 Printed: the job's target-test figures (the later 20 % of the recording in time) for the
 merged planner, constant velocity and the pool's best member chosen on target val, and
 the merged ADE relative to each (the bar: at least 5 % below constant velocity).
@@ -36,22 +38,33 @@ from immp_core.data.domains import data_root, get_domain, sources_for
 ETH_UCY_FPS = 25.0
 OFFSET_XY = (4321.5, -1234.25)  # metres: a site's own map frame
 OFFSET_FRAME = 900_000
+CLOCK_FPS = {"frames": ETH_UCY_FPS, "seconds": 1.0}  # readings of the `frame` column per s
 
 
-def site_table(site: str, fraction: float, drop: float, seed: int) -> bytes:
+def site_table(site: str, fraction: float, drop: float, seed: int, clock: str) -> bytes:
     """The first `fraction` of the site's raw recording (in time) as an upload CSV, offset
-    and with `drop` of its rows missing. A site of several recordings (univ) uploads its
-    longest: a user uploads one recording."""
+    and with `drop` of its rows missing, on `clock` ("frames" at 25 fps, or "seconds" with
+    text agent labels). A site of several recordings (univ) uploads its longest: a user
+    uploads one recording."""
     recordings = [np.loadtxt(data_root() / path) for path in get_domain(site).files["all"]]
     rows = max(recordings, key=len)  # frame, agent, x, y
     first, last = rows[:, 0].min(), rows[:, 0].max()
     kept_span = rows[:, 0] <= first + fraction * (last - first)
     keep = kept_span & (np.random.default_rng(seed).random(len(rows)) >= drop)
     lines = [
-        f"{int(frame) + OFFSET_FRAME},{int(agent)},{x + OFFSET_XY[0]:.4f},{y + OFFSET_XY[1]:.4f}"
+        f"{_time(int(frame) + OFFSET_FRAME, clock)},{_agent(int(agent), clock)},"
+        f"{x + OFFSET_XY[0]:.4f},{y + OFFSET_XY[1]:.4f}"
         for frame, agent, x, y in rows[keep]
     ]
     return ("frame,agent_id,x,y\n" + "\n".join(lines) + "\n").encode()
+
+
+def _time(frame: int, clock: str) -> str:
+    return str(frame) if clock == "frames" else repr(frame / ETH_UCY_FPS)
+
+
+def _agent(agent: int, clock: str) -> str:
+    return str(agent) if clock == "frames" else f"ped-{agent}"
 
 
 def build_pool(args: argparse.Namespace, out: Path) -> Path:
@@ -84,6 +97,12 @@ def main() -> None:
     parser.add_argument(
         "--fraction", type=float, default=1.0, help="upload the first part of the recording"
     )
+    parser.add_argument(
+        "--clock",
+        choices=CLOCK_FPS,
+        default="frames",
+        help="upload frame numbers at 25 fps, or timestamps in seconds with text agent labels",
+    )
     parser.add_argument("--seed", type=int, default=0)
     add_job_parameters(parser)
     args = parser.parse_args()
@@ -92,14 +111,15 @@ def main() -> None:
     print(f"site {args.site}; pool sources (none holds its recording): {', '.join(sources)}")
     with tempfile.TemporaryDirectory() as tmp:
         pool_dir = args.pool or build_pool(args, args.pool_out or Path(tmp) / "pool")
-        table = site_table(args.site, args.fraction, args.drop, args.seed)
+        table = site_table(args.site, args.fraction, args.drop, args.seed, args.clock)
         with served(Path(tmp) / "immp") as zoo:
             pushed = zoo.push_pool(pool_dir)
             print(f"pushed {len(pushed)} checkpoint files from {pool_dir}")
-            dataset = zoo.upload_dataset(table, name=f"{args.site}-site", fps=ETH_UCY_FPS)
+            fps = CLOCK_FPS[args.clock]
+            dataset = zoo.upload_dataset(table, name=f"{args.site}-site", fps=fps)
             print(
-                f"uploaded {args.fraction:.0%} of the recording at {ETH_UCY_FPS:g} fps, offset "
-                f"{OFFSET_XY} m and "
+                f"uploaded {args.fraction:.0%} of the recording as {args.clock} (fps {fps:g}), "
+                f"offset {OFFSET_XY} m and "
                 f"{OFFSET_FRAME} frames, {args.drop:.0%} of rows dropped: windows per split "
                 f"{dataset['splits']}"
             )

@@ -112,6 +112,10 @@ def test_reports_rank_the_sources_by_summed_weight_beside_zero_shot_val_ade(
     out = tmp_path / "ranking.png"
     plot_source_ranking(rankings[0], out, "test")
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # A ranking made before the weight per member (a committed folder) still plots.
+    older = {k: v for k, v in rankings[0].items() if not k.endswith("per_member")}
+    plot_source_ranking(older, tmp_path / "older.png", "test")
+    assert (tmp_path / "older.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_reports_give_the_pool_interval_the_backbone_used(tmp_path: Path) -> None:

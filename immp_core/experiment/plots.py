@@ -61,24 +61,37 @@ def plot_weight_heatmap(
 
 
 def plot_source_ranking(ranking: dict[str, Any], out: Path, title: str) -> None:
-    """The paper's Fig. 3: summed merge weight per source beside its zero-shot val ADE,
-    sources ordered best zero-shot first; `ranking` is one `source_ranking` answer."""
+    """The paper's Fig. 3: summed merge weight per source and the weight per member beside
+    its zero-shot val ADE, sources ordered best zero-shot first; `ranking` is one
+    `source_ranking` answer (one made before the weight per member has two panels)."""
     val_ade = ranking["val_ade"]
     sources = sorted(val_ade, key=val_ade.__getitem__)
-    rho = ranking["spearman"]
-    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 0.45 * len(sources) + 2.2), sharey=True)
+    per_member = ranking.get("weight_per_member")
+    panels = 3 if per_member else 2
+    fig, axes = plt.subplots(
+        1, panels, figsize=(5.5 * panels, 0.45 * len(sources) + 2.2), sharey=True
+    )
     positions = np.arange(len(sources))
-    left.barh(positions, [ranking["total_weight"][s] for s in sources], color="tab:blue")
-    left.set_yticks(positions, sources)
-    left.invert_yaxis()
-    left.set_xlabel("learned merge weight, summed per source")
-    right.barh(positions, [val_ade[s] for s in sources], color="tab:orange")
-    right.set_xlabel("zero-shot ADE on the target val split (m)")
-    rho_text = "undefined" if rho is None else f"{rho:.2f}"
-    fig.suptitle(f"{title}: Spearman rho (higher weight vs lower ADE) = {rho_text}")
+    axes[0].barh(positions, [ranking["total_weight"][s] for s in sources], color="tab:blue")
+    axes[0].set_yticks(positions, sources)
+    axes[0].invert_yaxis()
+    axes[0].set_xlabel("learned merge weight, summed per source")
+    if per_member:
+        axes[1].barh(positions, [per_member[s] for s in sources], color="tab:cyan")
+        axes[1].set_xlabel("weight per member (each stage's mean, added)")
+    axes[-1].barh(positions, [val_ade[s] for s in sources], color="tab:orange")
+    axes[-1].set_xlabel("zero-shot ADE on the target val split (m)")
+    title_text = f"{title}: Spearman rho (higher weight vs lower ADE) = {_rho(ranking['spearman'])}"
+    if per_member:
+        title_text += f", per member {_rho(ranking.get('spearman_per_member'))}"
+    fig.suptitle(title_text)
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)
+
+
+def _rho(rho: float | None) -> str:
+    return "undefined" if rho is None else f"{rho:.2f}"
 
 
 def plot_immp_ranking(rankings: list[dict[str, Any]], out: Path, title: str) -> bool:

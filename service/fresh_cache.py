@@ -3,7 +3,8 @@
 An entry is served while nothing was written through the same store object since it was
 read (revoking a token, moving an alias, naming a version: `MetadataStore.writes`) and
 for at most `ttl_seconds`, which bounds how long a write made by another process (the
-CLI, another replica) can go unseen.
+CLI, another replica) can go unseen. A key is read by one thread at a time: requests that
+miss it while it is being read wait for that read instead of each reading the database.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ class FreshCache(Generic[KeyT, ValueT]):
         self._capacity = capacity
         self._entries: OrderedDict[KeyT, tuple[ValueT, int, float]] = OrderedDict()
         self._lock = threading.Lock()
+        self._reading: dict[KeyT, threading.Lock] = {}  # a lock per key being read
 
     def get(self, key: KeyT) -> ValueT | None:
         """The cached value, if it is still fresh."""
@@ -41,10 +43,25 @@ class FreshCache(Generic[KeyT, ValueT]):
             return value
 
     def load(self, key: KeyT, read: Callable[[], ValueT | None]) -> ValueT | None:
-        """The cached value, else `read()` (kept unless it is None)."""
+        """The cached value, else `read()` (kept unless it is None); concurrent misses of
+        one key share one read."""
         value = self.get(key)
         if value is not None:
             return value
+        with self._lock:
+            reading = self._reading.setdefault(key, threading.Lock())
+        try:
+            with reading:
+                value = self.get(key)  # read by the thread this one waited for
+                if value is None:
+                    value = self._read(key, read)
+        finally:
+            with self._lock:
+                if self._reading.get(key) is reading and not reading.locked():
+                    del self._reading[key]
+        return value
+
+    def _read(self, key: KeyT, read: Callable[[], ValueT | None]) -> ValueT | None:
         # Counted before the read: a write that commits during it makes the entry stale.
         writes, read_at = self._store.writes, time.monotonic()
         value = read()

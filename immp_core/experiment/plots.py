@@ -14,6 +14,7 @@ import numpy as np
 from immp_core.data.plots import plot_scenes
 from immp_core.data.samples import SampleSet
 from immp_core.experiment.comparison import BAR_PERCENT, REFERENCE, Setting
+from immp_core.experiment.ranking import rho_text
 from immp_core.merge.stages import weight_tables
 
 
@@ -81,17 +82,14 @@ def plot_source_ranking(ranking: dict[str, Any], out: Path, title: str) -> None:
         axes[1].set_xlabel("weight per member (each stage's mean, added)")
     axes[-1].barh(positions, [val_ade[s] for s in sources], color="tab:orange")
     axes[-1].set_xlabel("zero-shot ADE on the target val split (m)")
-    title_text = f"{title}: Spearman rho (higher weight vs lower ADE) = {_rho(ranking['spearman'])}"
+    rho = rho_text(ranking["spearman"])
+    title_text = f"{title}: Spearman rho (higher weight vs lower ADE) = {rho}"
     if per_member:
-        title_text += f", per member {_rho(ranking.get('spearman_per_member'))}"
+        title_text += f", per member {rho_text(ranking.get('spearman_per_member'))}"
     fig.suptitle(title_text)
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)
-
-
-def _rho(rho: float | None) -> str:
-    return "undefined" if rho is None else f"{rho:.2f}"
 
 
 def plot_immp_ranking(rankings: list[dict[str, Any]], out: Path, title: str) -> bool:

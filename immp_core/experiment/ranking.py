@@ -82,23 +82,21 @@ def _stage_of(group: str, last_stage: str) -> str:
     return stage if sep else last_stage
 
 
-def weight_per_member(
+def checkpoints_per_stage(
     weights: Mapping[str, Mapping[str, float]], last_stage: str
-) -> dict[str, float]:
-    """source -> the sum over stages of that stage's mean total weight per checkpoint."""
-    totals: dict[tuple[str, str], float] = {}
-    members: dict[tuple[str, str], int] = {}
+) -> dict[str, dict[str, int]]:
+    """stage -> source -> how many of the source's checkpoints carry weights of that stage."""
+    counts: dict[str, dict[str, int]] = {}
     for label, row in weights.items():
         for stage in {_stage_of(group, last_stage) for group in row}:
-            key = (source_of(label), stage)
-            members[key] = members.get(key, 0) + 1
-            totals[key] = totals.get(key, 0.0) + sum(
-                value for group, value in row.items() if _stage_of(group, last_stage) == stage
-            )
-    per_member: dict[str, float] = {}
-    for (source, stage), total in totals.items():
-        per_member[source] = per_member.get(source, 0.0) + total / members[(source, stage)]
-    return per_member
+            per_source = counts.setdefault(stage, {})
+            per_source[source_of(label)] = per_source.get(source_of(label), 0) + 1
+    return counts
+
+
+def rho_text(rho: float | None) -> str:
+    """A Spearman rho as reports and plots print it."""
+    return "undefined" if rho is None else f"{rho:.2f}"
 
 
 def source_ranking(
@@ -106,7 +104,7 @@ def source_ranking(
 ) -> dict[str, Any]:
     """Summed weights per source and group, per component and in total, and Spearman's rho
     between each source's summed weight and its negated zero-shot val ADE; the same rho
-    for the weight per member (`weight_per_member`), which member counts do not sway.
+    for the weight per member, which member counts do not sway.
 
     A weight column "<stage>/<group>" belongs to that earlier stage (a GameTheoretic
     forecaster), a plain one to `last_stage`. rho is over the sources both sides know.
@@ -120,7 +118,13 @@ def source_ranking(
             per_source = components.setdefault(_stage_of(group, last_stage), {})
             per_source[source] = per_source.get(source, 0.0) + value
     total = {source: float(sum(groups.values())) for source, groups in per_group.items()}
-    per_member = weight_per_member(weights, last_stage)
+    # The weight per member: each stage's sum over the source's checkpoints of that stage,
+    # divided by their number, added over the stages.
+    counts = checkpoints_per_stage(weights, last_stage)
+    per_member: dict[str, float] = {}
+    for stage, sums in components.items():
+        for source, value in sums.items():
+            per_member[source] = per_member.get(source, 0.0) + value / counts[stage][source]
     return {
         "summed_weights": per_group,
         "total_weight": total,

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from immp_core.experiment.ranking import source_ranking
+from immp_core.experiment.ranking import rho_text, source_ranking
 from immp_core.experiment.runner import ExperimentResult, MethodRun
 from immp_core.models.registry import architecture_class
 from immp_core.run_conditions import run_conditions
@@ -105,8 +105,7 @@ def ranking_lines(rankings: list[dict[str, Any]], val_ade: Mapping[str, float]) 
 def _rhos_text(runs: Sequence[Mapping[str, Any]], key: str) -> str:
     rhos = [r.get(key) for r in runs]
     per_seed = ", ".join(
-        f"seed {r['seed']} " + ("undefined" if rho is None else f"{rho:.2f}")
-        for r, rho in zip(runs, rhos, strict=True)
+        f"seed {r['seed']} {rho_text(rho)}" for r, rho in zip(runs, rhos, strict=True)
     )
     defined = [rho for rho in rhos if rho is not None]
     return per_seed + (f"; mean {np.mean(defined):.2f}" if defined else "")

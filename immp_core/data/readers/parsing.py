@@ -133,10 +133,9 @@ def quick_csv_columns(
     file's first line, split; every other line is a record of exactly those columns, each
     column parsed as its kind: "int" (and "label") a plain decimal integer (int64),
     "float" a decimal number (float64, possibly not finite), "text" the raw field (not
-    stripped). Whatever
-    the parser does not take (quotes, a field too few or too many, a blank line with
-    spaces, an integral float such as "12.0" in an int column, an empty or bad value)
-    gives None: the caller then reads the file with the strict parser, which accepts it
+    stripped). Whatever the parser does not take (quotes, a field too few or too many, a
+    blank line with spaces, an integral float such as "12.0" in an int column, an empty or
+    bad value) gives None: the caller then reads the file with the strict parser, which accepts it
     or names the line. What it does take, it reads as the strict parser would: the caller
     must still refuse what the strict parser refuses (range, duplicates, roles, row count)
     and fall back to it to name the line.

@@ -10,6 +10,10 @@ one, for comparison) that decides whether IMMP + Finetune keeps it (`significanc
 Each rate's run is also refit from the same start on train and val together, for the
 epochs and at the rates val chose (`refit_on_train_and_val`), and its test ADE printed:
 what the refit a kept fine-tune now gets changes on test.
+Each rate's val gain is also split in time: over val's earlier and later windows (before
+and from the median start step of their recording), each with its agent-clustered error.
+A gain that holds only on the earlier half, nearer train in time, is the sign of a
+recording that drifts toward test (README, "The fine-tune's acceptance").
 Test ADE is printed to read, never used to choose.
 Usage: python benchmarks/finetune_rates.py --target thor --arch gametheoretic --pool-dir DIR
 """
@@ -24,6 +28,7 @@ import torch
 
 from immp_core.baselines.constant_velocity import constant_velocity_plan
 from immp_core.data.domains import load_domain, sources_for
+from immp_core.data.samples import SampleSet
 from immp_core.evaluate import evaluate
 from immp_core.experiment.budget import Budget
 from immp_core.experiment.runner import merge_pool
@@ -36,6 +41,28 @@ from immp_core.merge.finetune import (
 )
 from immp_core.merge.significance import agent_clusters, significant_gain
 from immp_core.merge.validation import plan_errors
+
+
+def later_windows(samples: SampleSet) -> np.ndarray:
+    """(N,) True for a window starting at or after its recording's median start step."""
+    later = np.zeros(len(samples), bool)
+    for recording in np.unique(samples.recording):
+        rows = samples.recording == recording
+        steps = samples.start_step[rows]
+        later[rows] = steps >= np.median(steps)
+    return later
+
+
+def halves_text(before: np.ndarray, after: np.ndarray, samples: SampleSet) -> str:
+    """The val gain of `after` over `before` on val's earlier and later windows."""
+    later = later_windows(samples)
+    parts = []
+    for name, rows in (("earlier", ~later), ("later", later)):
+        indices = np.flatnonzero(rows)
+        gain, error, _ = significant_gain(before[indices], after[indices], samples.subset(indices))
+        spread = f"{gain / error:+.1f} SE" if error > 0 else "no spread"
+        parts.append(f"{name} {rows.sum()} windows {gain:+.4f} m ({spread})")
+    return "val gain by time: " + ", ".join(parts)
 
 
 def main() -> None:
@@ -85,6 +112,8 @@ def main() -> None:
         test = evaluate(model, splits["test"])["ade"]
         curve = " ".join(f"{entry['val_ade']:.3f}" for entry in history)
         print(f"  fine-tune at {lr:g}: kept val {kept:.4f} / test {test:.4f}; val by epoch {curve}")
+        tuned_errors = plan_errors(model, **errors)
+        print(f"    {halves_text(start_errors, tuned_errors, splits['val'])}")
         schedule = refit_schedule(history)
         refit_test = None
         if schedule:
@@ -101,7 +130,7 @@ def main() -> None:
             epochs = f"{len(schedule)} epoch{'s' if len(schedule) > 1 else ''}"
             print(f"    refit on train + val, {epochs}: test {refit_test:.4f}")
         if best is None or kept < best[0]:
-            best = (kept, lr, plan_errors(model, **errors), refit_test)
+            best = (kept, lr, tuned_errors, refit_test)
     assert best is not None
     gain, error, significant = significant_gain(start_errors, best[2], splits["val"])
     window_level = (start_errors - best[2]).std(ddof=1) / np.sqrt(len(start_errors))

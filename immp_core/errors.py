@@ -31,6 +31,12 @@ class DataFormatError(ImmpError):
         self.field = field
 
 
+class ImplausibleSpeedError(DataFormatError):
+    """A table that parses, but whose agents move faster than people or robots can."""
+
+    code = "implausible_speed"
+
+
 class UnknownNameError(ImmpError):
     """A registry lookup (domain, architecture, merge method) that names nothing known."""
 

@@ -88,6 +88,7 @@ ERROR_STATUS: dict[str, int] = {
     "checkpoint_in_use": 409,
     # datasets
     "data_format": 422,
+    "implausible_speed": 422,
     "empty_split": 422,
     # lookups
     "not_found": 404,

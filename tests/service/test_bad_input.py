@@ -425,6 +425,11 @@ def swap_x(line: str, value: str) -> str:
     return ",".join([frame, agent, value, y])
 
 
+def in_millimetres(line: str) -> str:
+    frame, agent, x, y = line.split(",")
+    return ",".join([frame, agent, f"{float(x) * 1000:.1f}", f"{float(y) * 1000:.1f}"])
+
+
 def with_roles(lines: list[str], bad_row: int) -> bytes:
     return table_lines(
         ["frame,agent_id,x,y,role"]
@@ -466,6 +471,16 @@ TABLE_CASES: dict[str, tuple[TableCase, int, str]] = {
         "data_format",
     ),
     "CSV with an empty val split": (lambda e, t: post_table(e, t(400)), 422, "empty_split"),
+    "CSV in millimetres": (
+        lambda e, t: post_table(e, table_lines([eth(t)[0], *map(in_millimetres, eth(t)[1:])])),
+        422,
+        "implausible_speed",
+    ),
+    "fps far too high for the clock": (
+        lambda e, t: post_table(e, t(1500), fps="625"),
+        422,
+        "implausible_speed",
+    ),
     "fps 0": (lambda e, t: post_table(e, t(1500), fps="0"), 422, "invalid_fps"),
     "fps negative": (lambda e, t: post_table(e, t(1500), fps="-25"), 422, "invalid_fps"),
     "fps NaN": (lambda e, t: post_table(e, t(1500), fps="nan"), 422, "invalid_fps"),

@@ -33,6 +33,7 @@ from immp_core.data.readers.parsing import (
     load_text,
     quick_csv_columns,
 )
+from immp_core.data.speeds import check_plausible_speed
 from immp_core.data.tracks import Tracks
 from immp_core.errors import DataFormatError
 
@@ -52,7 +53,9 @@ def read_table(source: str | Path | bytes, fps: float, name: str) -> Tracks:
     fps = _check_fps(fps, name)
     text = load_text(source, name)
     quick = _quick_tracks(text, fps, name)
-    return quick if quick is not None else _strict_tracks(text, fps, name)
+    tracks = quick if quick is not None else _strict_tracks(text, fps, name)
+    check_plausible_speed(tracks, name)
+    return tracks
 
 
 def _strict_tracks(text: str, fps: float, name: str) -> Tracks:

@@ -1,7 +1,7 @@
 """Whether an uploaded table moves its agents at speeds people and ground robots move at.
 
-A table in centimetres or millimetres, or frame numbers given with a clock that runs too
-slow (`fps` 25 for timestamps in seconds), parses cleanly and splits into windows, yet
+A table in centimetres or millimetres, or one given an `fps` far too high for its clock
+(25 for timestamps in seconds), parses cleanly and splits into windows, yet
 every planner then meets agents moving 25 to 1,000 times their real speed: a merge job
 would run to the end and serve a planner fit for nothing. The median speed over every
 agent's consecutive points tells such a table apart at once, so the upload is refused

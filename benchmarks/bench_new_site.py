@@ -73,6 +73,8 @@ def build_pool(args: argparse.Namespace, out: Path) -> Path:
     command += ["--interval", str(args.interval), "--seed", str(args.seed), "--no-progress"]
     if args.epoch_samples is not None:
         command += ["--epoch-samples", str(args.epoch_samples)]
+    if args.ema_decay is not None:
+        command += ["--ema-decay", str(args.ema_decay)]
     print("$ immp " + " ".join(command[3:]), flush=True)
     start = time.perf_counter()
     subprocess.run(command, cwd=REPO, check=True)
@@ -92,6 +94,9 @@ def main() -> None:
     parser.add_argument("--interval", type=int, default=1, help="pool build: keep every C-th")
     parser.add_argument(
         "--epoch-samples", type=int, default=300, help="pool build: samples per epoch"
+    )
+    parser.add_argument(
+        "--ema-decay", type=float, help="pool build: keep moving averages of weights"
     )
     parser.add_argument("--drop", type=float, default=0.05, help="share of rows left out")
     parser.add_argument(

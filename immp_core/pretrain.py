@@ -16,6 +16,11 @@ every `interval`-th epoch of that stage. They are merged stage by stage later.
 Every epoch trains on its own seeded draw of the train split (`EpochDraws`: the pool
 budget's samples per epoch, drawn afresh from the whole split).
 
+With `ema_decay`, what each epoch validates and keeps is the exponential moving average
+of the stage's weights over its steps (`WeightAverage`), not the last step's weights;
+the plateau schedule reads the average's val loss, training goes on from the trained
+weights, and a stage ends on its average (a later stage trains on top of it).
+
 On the CPU a seed makes the whole run deterministic; CUDA kernels (cuDNN LSTMs) are not
 bitwise deterministic, so GPU runs give the same theta_0 but slightly different members.
 """
@@ -23,6 +28,7 @@ bitwise deterministic, so GPU runs give the same theta_0 but slightly different 
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
+from contextlib import nullcontext
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +48,7 @@ from immp_core.models.base import Planner
 from immp_core.models.registry import build
 from immp_core.pool import add_members, write_theta0
 from immp_core.run_conditions import run_conditions
+from immp_core.weight_average import WeightAverage
 
 # The selection rules of the pool, each keeping the epoch with the lowest value of a metric.
 BEST_SELECTIONS = {"best_ade": "ade", "best_fde": "fde", "best_cr": "cr", "best_mr": "mr"}
@@ -84,6 +91,7 @@ def pretrain_domain(
     progress: bool = True,
     stage_epochs: Mapping[str, int] | None = None,
     lr: float = 1e-3,
+    ema_decay: float | None = None,
 ) -> list[Path]:
     """Train `architecture` on `domain`'s train split into the pool at `out_dir`.
 
@@ -109,6 +117,7 @@ def pretrain_domain(
         stage_epochs=stage_epochs,
         lr=lr,
         draws=EpochDraws.of([len(train)], epoch_samples, seed),
+        ema_decay=ema_decay,
     )
 
 
@@ -148,6 +157,7 @@ def pretrain_on_samples(
     draws: EpochDraws | None = None,
     lr_schedule: Mapping[str, Sequence[float]] | None = None,
     on_epoch: Callable[[str, int, float], None] | None = None,
+    ema_decay: float | None = None,
 ) -> list[Path]:
     """Pre-merging on given train / val samples, labelled `domain` in the pool; each
     epoch on `draws`' samples of `train` (None: all of them).
@@ -158,6 +168,7 @@ def pretrain_on_samples(
     it may be given no `val`: no epoch is validated, and only the `interval`-th epochs
     are kept (with no val metrics); the states trained are the same either way.
     `on_epoch(stage, epoch, lr)` is told the rate each epoch trained at, after it.
+    `ema_decay` (None: off) validates and keeps each stage's moving average of weights.
     """
     for name, value in (("epochs", epochs), ("interval", interval), ("batch_size", batch_size)):
         if value < 1:
@@ -193,6 +204,11 @@ def pretrain_on_samples(
     for stage_index, stage in enumerate(model.stages):
         final = stage == model.stages[-1]
         optimizer, scheduler = _optimiser(model, stage, lr)
+        average = (
+            None
+            if ema_decay is None
+            else WeightAverage(model, model.stage_parameters(stage), ema_decay)
+        )
         bar = tqdm(
             range(1, counts[stage] + 1), desc=f"{domain} {stage}", disable=not progress, leave=True
         )
@@ -222,41 +238,46 @@ def pretrain_on_samples(
                 optimizer,
                 target,
                 train_forecasts.of(drawn),
+                average,
             )
             if on_epoch is not None:
                 on_epoch(stage, epoch, epoch_lr)
-            if val is None:  # a replay: nothing to choose, nothing to validate
-                bar.set_postfix(loss=f"{train_loss:.4f}")
-                if epoch % interval == 0:
-                    members.append(_snapshot(model, stage, theta0, domain, "epoch", epoch, {}))
-                continue
-            val_loss = _mean_loss(model, stage, val, batch_size, target, val_forecasts)
-            if lr_schedule is None:
-                scheduler.step(val_loss)
-            if final:
-                metrics = evaluate(
-                    model,
-                    val,
-                    batch_size=batch_size,
-                    device=target,
-                    neighbor_forecast=val_forecasts,
-                )
-                selections = BEST_SELECTIONS
-            else:
-                metrics = {"ade": _stage_ade(model, stage, val, batch_size, target)}
-                selections = EARLIER_STAGE_SELECTIONS
-            metrics["loss"] = val_loss
-            bar.set_postfix(loss=f"{train_loss:.4f}", val_ade=f"{metrics['ade']:.3f}")
-            for selection, key in selections.items():
-                if (stage, selection) not in best or metrics[key] < best[stage, selection][0]:
-                    best[stage, selection] = (
-                        metrics[key],
-                        _snapshot(model, stage, theta0, domain, selection, epoch, metrics),
+            with nullcontext() if average is None else average.applied():
+                if val is None:  # a replay: nothing to choose, nothing to validate
+                    bar.set_postfix(loss=f"{train_loss:.4f}")
+                    if epoch % interval == 0:
+                        members.append(_snapshot(model, stage, theta0, domain, "epoch", epoch, {}))
+                    continue
+                val_loss = _mean_loss(model, stage, val, batch_size, target, val_forecasts)
+                if lr_schedule is None:
+                    scheduler.step(val_loss)
+                if final:
+                    metrics = evaluate(
+                        model,
+                        val,
+                        batch_size=batch_size,
+                        device=target,
+                        neighbor_forecast=val_forecasts,
                     )
-            if epoch % interval == 0:
-                members.append(_snapshot(model, stage, theta0, domain, "epoch", epoch, metrics))
+                    selections = BEST_SELECTIONS
+                else:
+                    metrics = {"ade": _stage_ade(model, stage, val, batch_size, target)}
+                    selections = EARLIER_STAGE_SELECTIONS
+                metrics["loss"] = val_loss
+                bar.set_postfix(loss=f"{train_loss:.4f}", val_ade=f"{metrics['ade']:.3f}")
+                for selection, key in selections.items():
+                    if (stage, selection) not in best or metrics[key] < best[stage, selection][0]:
+                        best[stage, selection] = (
+                            metrics[key],
+                            _snapshot(model, stage, theta0, domain, selection, epoch, metrics),
+                        )
+                if epoch % interval == 0:
+                    members.append(_snapshot(model, stage, theta0, domain, "epoch", epoch, metrics))
+        if average is not None:
+            average.load_into_model()
     kept = [ckpt for _, ckpt in best.values()]
-    written = add_members(out_dir, kept + members, trained_with=run_conditions(target))
+    made_with = run_conditions(target) | ({} if ema_decay is None else {"ema_decay": ema_decay})
+    written = add_members(out_dir, kept + members, trained_with=made_with)
     return [theta0_path, *written]
 
 
@@ -310,6 +331,7 @@ def _train_epoch(
     optimizer: torch.optim.Optimizer,
     device: torch.device,
     forecasts: np.ndarray | None,
+    average: WeightAverage | None,
 ) -> float:
     model.train()
     total = torch.zeros((), device=device)
@@ -321,6 +343,8 @@ def _train_epoch(
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
+        if average is not None:
+            average.update()
         # Accumulated on the device: one host sync per epoch, not per batch.
         total += loss.detach() * len(batch)
     return float(total) / len(train)

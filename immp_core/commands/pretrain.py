@@ -62,6 +62,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="samples each epoch draws afresh from the whole train split (default: the "
         f"budget's {budget.epoch_samples}; a number above a split's size takes all of it)",
     )
+    parser.add_argument(
+        "--ema-decay",
+        type=float,
+        default=None,
+        help="validate and keep each stage's exponential moving average of weights, with "
+        "this decay per step, e.g. 0.995 (default: off, the last step's weights)",
+    )
     parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if any)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     parser.set_defaults(handler=run)
@@ -80,6 +87,7 @@ def run(args: argparse.Namespace) -> int:
         "device": args.device,
         "progress": not args.no_progress,
         "stage_epochs": _stage_epochs(args.stage_epochs),
+        "ema_decay": args.ema_decay,
     }
     if args.domain is not None:
         written = {args.domain: pretrain_domain(args.arch, args.domain, args.out, **options)}

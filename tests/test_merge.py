@@ -515,3 +515,30 @@ def test_finetune_blend_serves_the_point_between_merge_and_finetune(
     none = run_merge("immp", theta0, pool, *splits, {**params, "finetune_blend": 0.0})
     for name, tensor in none.state.items():
         assert torch.equal(tensor, before[name]), name
+
+
+def test_immp_can_start_from_the_member_best_on_target_val(theta0, pool, splits: Splits):
+    pool = pool[::-1]  # the best member last: the pool's first is no answer by default
+    labels = member_labels(pool)
+    ades = [evaluate(m.build_model(), splits[1])["ade"] for m in pool]
+    best = int(np.argmin(ades))
+    assert len(set(ades)) == len(ades) and best == len(pool) - 1
+    params = {"epochs": 0, "init": "best_member", "batch_size": 32}
+    start = run_merge("immp", theta0, pool, *splits, params)
+    assert start.lineage["selected"]["start_member"] == labels[best]
+    # Every planner column sits on that member; the forecaster stage starts on the best
+    # forecaster, here theta_0's (the trained members' own, unchanged by their training).
+    for label, groups in start.weights.items():
+        planner = {groups[g] for g in ("ego", "surr", "inter", "else")}
+        assert planner == {1.0 if label == labels[best] else 0.0}, label
+    # So the merge is the member itself.
+    for name, tensor in start.state.items():
+        torch.testing.assert_close(tensor, pool[best].state[name], rtol=0, atol=1e-6)
+    # Trained from there and kept at its best on val, it is never worse there.
+    trained = run_merge("immp", theta0, pool, *splits, {**params, "epochs": 3, "lr": 0.05})
+    assert trained.lineage["selected"]["val_ade"] <= ades[best] + 1e-6
+    # The reference code's start, the default, names no member.
+    uniform = run_merge("immp", theta0, pool, *splits, {"epochs": 0, "batch_size": 32})
+    assert "start_member" not in uniform.lineage["selected"]
+    planner_weights = [row[g] for row in uniform.weights.values() for g in ("ego", "inter")]
+    assert planner_weights == pytest.approx([1 / 3] * 6)

@@ -1,18 +1,20 @@
 """IMMP: learn one merge weight per checkpoint and group against the target's own loss.
 
 theta_g = theta_0,g + sum_i w[i, g] tau_i,g with w initialised to 1 / |P|, no clamp and
-no global lambda (as the reference code). w trains with Adam on the target train split
-using the loss of the stage being merged (stage by stage, `merge/stages.py`: a
-GameTheoretic forecaster on its own loss, then the planner on L_total; one stage for
-DIPP), evaluated by `torch.func.functional_call` on tensors rebuilt every step with one
-matrix product per group. The learning rate halves on a validation plateau (stepped
-once per epoch on the validation plan ADE, an earlier stage's own validation loss, not
-per batch); training stops early when validation stops improving, and the
-best-on-validation weights are kept (epoch 0, the uniform merge, included). With
-`keep="last"` the weights train for every epoch at the constant rate and the last are kept,
-as Alg. 1 is written: validation is recorded in the history but decides nothing.
-Optionally the merged planner is then fine-tuned as an ordinary model (last stage), and
-a kept fine-tune refit on target train and val together (`merge/finetune.py`).
+no global lambda (as the reference code); `init="best_member"` starts w instead on the
+pool member best on target val (1 for it, 0 for the others). w trains with Adam on the
+target train split using the loss of the stage being merged (stage by stage,
+`merge/stages.py`: a GameTheoretic forecaster on its own loss, then the planner on
+L_total; one stage for DIPP), evaluated by `torch.func.functional_call` on tensors
+rebuilt every step with one matrix product per group. The learning rate halves on a
+validation plateau (stepped once per epoch on the validation plan ADE, an earlier
+stage's own validation loss, not per batch); training stops early when validation stops
+improving, and the best-on-validation weights are kept (epoch 0, the start, included).
+With `keep="last"` the weights train for every epoch at the constant rate and the last
+are kept, as Alg. 1 is written: validation is recorded in the history but decides
+nothing. Optionally the merged planner is then fine-tuned as an ordinary model (last
+stage), and a kept fine-tune refit on target train and val together
+(`merge/finetune.py`).
 """
 
 from __future__ import annotations
@@ -32,9 +34,12 @@ from immp_core.merge.finetune import (
     finetune_units,
 )
 from immp_core.merge.registry import MAX_EPOCHS, MAX_LR, MergeMethod, MethodParameter, register
-from immp_core.merge.task_vectors import GRANULARITIES
+from immp_core.merge.task_vectors import GRANULARITIES, TaskVectors
 
 KEEP_CHOICES = ("best", "last")
+# Where the weights start: 1 / |P| each (the reference code), or all on the member that
+# scores best on target val (each group's weight 1 for it, 0 for the others).
+INIT_CHOICES = ("uniform", "best_member")
 # The fine-tune's choices (FinetuneChoice.summary) sit in `selected` under this prefix.
 FINETUNE_KEY_PREFIX = "finetune_"
 
@@ -54,6 +59,15 @@ class LearnedMerge(MergeMethod):
         ),
         MethodParameter(
             "epochs", "int", 20, "merge-weight training epochs", minimum=0, maximum=MAX_EPOCHS
+        ),
+        MethodParameter(
+            "init",
+            "str",
+            "uniform",
+            "where the weights start: uniform = 1/|P| each (the reference code); best_member "
+            "= all on the pool member best on target val, so with keep=best the merge is "
+            "never worse on val than that member",
+            choices=INIT_CHOICES,
         ),
         MethodParameter(
             "lr",
@@ -122,13 +136,7 @@ class LearnedMerge(MergeMethod):
         if len(context.train) == 0 and params["epochs"] + finetune_epochs > 0:
             raise InvalidParameterError("the target train split has no samples to learn from")
         vectors = context.task_vectors(params["granularity"])
-        pool_size = context.pool_size
-        weights = torch.full(
-            (pool_size, len(vectors.groups)),
-            1.0 / pool_size,
-            device=context.device,
-            requires_grad=True,
-        )
+        weights, start_member = _initial_weights(context, vectors, params["init"])
         lr = params["lr"] if params["lr"] is not None else context.model.merge_lr
         optimizer = torch.optim.Adam([weights], lr=lr)
         scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
@@ -198,6 +206,8 @@ class LearnedMerge(MergeMethod):
 
         parameters = vectors.merge(best_weights)
         selected: dict[str, Any] = {"best_epoch": best_epoch, criterion: best_score}
+        if start_member is not None:
+            selected["start_member"] = context.labels[start_member]
         before_finetune = None
         if finetune_epochs > 0:
             before_finetune = parameters
@@ -231,3 +241,23 @@ class LearnedMerge(MergeMethod):
 
 
 register(LearnedMerge())
+
+
+def _initial_weights(
+    context: MergeContext, vectors: TaskVectors, init: str
+) -> tuple[torch.Tensor, int | None]:
+    """The (P, G) weights training starts from, and the member they sit on (best_member)."""
+    pool_size, groups = context.pool_size, len(vectors.groups)
+    if init == "uniform":
+        start = torch.full((pool_size, groups), 1.0 / pool_size, device=context.device)
+        return start.requires_grad_(), None
+    scores = []
+    for member in range(pool_size):
+        one_hot = torch.zeros((pool_size, groups), device=context.device)
+        one_hot[member] = 1.0
+        scores.append(context.val_score(vectors.merge(one_hot)))
+    # The first of equal scores: the pool's order decides a tie, never chance.
+    best = min(range(pool_size), key=scores.__getitem__)
+    start = torch.zeros((pool_size, groups), device=context.device)
+    start[best] = 1.0
+    return start.requires_grad_(), best

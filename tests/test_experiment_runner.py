@@ -104,6 +104,11 @@ def test_immp_merges_at_each_backbones_paper_rate(architecture: str) -> None:
     assert Budget(merge_lr=5e-2).merge_params("immp", architecture)["lr"] == 5e-2
 
 
+def test_immp_starts_on_the_best_member_unless_told_uniform() -> None:
+    assert Budget().merge_params("immp", "dipp")["init"] == "best_member"
+    assert Budget(merge_init="uniform").merge_params("immp", "dipp")["init"] == "uniform"
+
+
 def test_pool_budget_is_four_times_the_first_tables_and_pretrain_defaults_follow_it() -> None:
     budget = Budget()
     assert budget.pretrain_epochs * budget.epoch_samples >= 4 * 6 * 3000

@@ -19,7 +19,7 @@ from immp_core.experiment.plots import plot_immp_ranking, plot_sample_plans, plo
 from immp_core.experiment.report import source_rankings, write_reports
 from immp_core.experiment.runner import ExperimentResult, run_experiment
 from immp_core.losses import IMITATION_LOSSES
-from immp_core.merge.learned import KEEP_CHOICES
+from immp_core.merge.learned import INIT_CHOICES, KEEP_CHOICES
 from immp_core.models.registry import architecture_class
 
 
@@ -74,6 +74,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "the constant rate, Alg. 1 as written)",
     )
     parser.add_argument(
+        "--merge-init",
+        choices=INIT_CHOICES,
+        default=defaults.merge_init,
+        help="where IMMP's weights start: uniform (1/|P| each, the reference code) or "
+        "best_member (the pool member best on target val)",
+    )
+    parser.add_argument(
         "--finetune-lr",
         type=float,
         default=defaults.finetune_lr,
@@ -117,6 +124,7 @@ def experiment(args: argparse.Namespace) -> int:
         batch_size=args.batch_size,
         merge_lr=args.merge_lr,
         merge_keep=args.merge_keep,
+        merge_init=args.merge_init,
         finetune_lr=args.finetune_lr,
         finetune_blend=args.finetune_blend,
         pool=args.pool,

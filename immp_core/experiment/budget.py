@@ -42,6 +42,12 @@ class Budget:
     # Which IMMP weights a merge keeps (`merge.learned.KEEP_CHOICES`): "best" on target val
     # with early stopping, or "last", every epoch at the constant rate as Alg. 1 is written.
     merge_keep: str = "best"
+    # Where IMMP's weights start (`merge.learned.INIT_CHOICES`): on the pool member best
+    # on target val, so a merge kept at its best on val is never worse there than that
+    # member, or "uniform", 1/|P| each as the reference code (Table 1's runs before
+    # 16f48df). From the uniform start the merge was worse on target val than the best
+    # member in several new-site jobs (README, "IMMP's start").
+    merge_init: str = "best_member"
     finetune_epochs: int = 15  # IMMP + fine-tune and domain adaptation
     # None: each rate of `merge.finetune.FINETUNE_LRS` from the same start, the best on
     # target val kept, for IMMP + Finetune and Domain Adaptation alike.
@@ -73,6 +79,7 @@ class Budget:
                 epochs=self.merge_epochs,
                 lr=self.merge_lr_for(architecture),
                 keep=self.merge_keep,
+                init=self.merge_init,
                 patience=self.patience,
                 finetune_epochs=self.finetune_epochs,
                 finetune_lr=self.finetune_lr,

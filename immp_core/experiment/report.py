@@ -127,7 +127,9 @@ def choice_lines(runs: Sequence[MethodRun]) -> list[str]:
 def _choice_text(choices: Mapping[str, Any]) -> str:
     parts = []
     if "best_epoch" in choices:
-        parts.append(f"weights of epoch {choices['best_epoch']}")
+        start = choices.get("start_member")
+        started = "" if start is None else f" from {start}"
+        parts.append(f"weights of epoch {choices['best_epoch']}{started}")
     if "lambda" in choices:
         parts.append(f"lambda {choices['lambda']:g}")
     finetune = choices.get("finetune")

@@ -26,7 +26,7 @@ from immp_core.pool import Pool, write_pool
 from immp_core.pretrain import initial_checkpoint
 
 CONFIG = {"hidden": 8, "heads": 2, "feedforward": 16, "layers": 1}
-BUDGET = Budget(merge_lr=0.05, batch_size=32)
+BUDGET = Budget(merge_lr=0.05, batch_size=32, merge_init="uniform")
 
 
 def slice_of(samples: SampleSet, count: int, seed: int) -> SampleSet:

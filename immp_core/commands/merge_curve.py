@@ -2,7 +2,7 @@
 
 Trains the merge weights of a pool for each number of epochs asked (`keep="last"`: val
 decides nothing) and prints each state's plan ADE on the target's train, val and test
-splits beside constant velocity, with the change against the uniform start and its
+splits beside constant velocity, with the change against the start (`--merge-init`) and its
 agent-clustered standard error; writes merge_curve.json and merge_curve.png to --out.
 """
 
@@ -27,6 +27,7 @@ from immp_core.experiment.merge_curve import (
 )
 from immp_core.experiment.plots import plot_merge_curve
 from immp_core.experiment.runner import merge_pool
+from immp_core.merge.learned import INIT_CHOICES
 
 DEFAULT_EPOCHS = "0,1,2,3,4,6,8,12"
 
@@ -44,6 +45,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--merge-lr", type=float, default=None, help="IMMP weight rate (default: the backbone's)"
     )
+    parser.add_argument(
+        "--merge-init",
+        choices=INIT_CHOICES,
+        default=Budget.merge_init,
+        help="where the weights start: best_member (the pool member best on target val) "
+        "or uniform (1/|P| each, Averaging)",
+    )
     parser.add_argument("--out", type=Path, required=True, help="folder for the json and png")
     parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if any)")
     parser.set_defaults(handler=curve)
@@ -51,7 +59,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def curve(args: argparse.Namespace) -> int:
     epochs = _epoch_counts(args.epochs)
-    budget = Budget(merge_lr=args.merge_lr)
+    budget = Budget(merge_lr=args.merge_lr, merge_init=args.merge_init)
     pool = merge_pool(args.pool_dir, sources_for(args.target), budget)
     if not pool.members:
         raise InvalidParameterError(f"--pool-dir: {args.pool_dir} holds no member for the target")

@@ -2,12 +2,13 @@
 
 Early stopping keeps the merge weights best on the target VAL split. Where val is small
 (a few dozen agents) it may disagree with the splits around it in time, and the weights
-then stay at their uniform start (= Averaging) whatever training would have reached.
-This measures that: the merge trained with `keep="last"` (every epoch at the constant
-rate, val deciding nothing) for each number of epochs asked, the runs sharing one
-trajectory (batch order is seeded per epoch), and each state's plan ADE on train, val
-and test. The change against the uniform start comes with its agent-clustered standard
-error (`merge.significance`), as the fine-tune's acceptance measures val's noise.
+then stay at their start (the budget's `merge_init`: the member best on val, or the
+uniform start, = Averaging) whatever training would have reached. This measures that:
+the merge trained with `keep="last"` (every epoch at the constant rate, val deciding
+nothing) for each number of epochs asked, the runs sharing one trajectory (batch order
+is seeded per epoch), and each state's plan ADE on train, val and test. The change
+against the start comes with its agent-clustered standard error (`merge.significance`),
+as the fine-tune's acceptance measures val's noise.
 
 A diagnosis, not a choice: nothing here feeds back into any method, and the test split
 is only read to report.
@@ -36,8 +37,8 @@ SPLITS = ("train", "val", "test")
 
 @dataclass(frozen=True)
 class SplitScore:
-    """One split's plan ADE, and its change against the uniform start with that change's
-    agent-clustered standard error (negative: better than uniform)."""
+    """One split's plan ADE, and its change against the start with that change's
+    agent-clustered standard error (negative: better than the start)."""
 
     ade: float
     change: float
@@ -46,7 +47,7 @@ class SplitScore:
 
 @dataclass(frozen=True)
 class CurvePoint:
-    epochs: int  # merge-weight epochs trained (0: the uniform start, Averaging)
+    epochs: int  # merge-weight epochs trained (0: the start)
     scores: dict[str, SplitScore]  # split -> score
 
 
@@ -72,7 +73,7 @@ def merge_curve(
         "finetune_epochs": 0,
         "keep": "last",
     }
-    uniform: dict[str, np.ndarray] = {}
+    start: dict[str, np.ndarray] = {}
     points = []
     for count in wanted:
         merged = run_merge(
@@ -89,8 +90,8 @@ def merge_curve(
         scores = {}
         for name in SPLITS:
             errors = _errors(model, splits[name], device)
-            uniform.setdefault(name, errors)
-            change = errors - uniform[name]
+            start.setdefault(name, errors)
+            change = errors - start[name]
             scores[name] = SplitScore(
                 float(errors.mean()),
                 float(change.mean()),

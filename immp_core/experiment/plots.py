@@ -162,7 +162,7 @@ def plot_merge_curve(payload: dict[str, Any], out: Path, title: str) -> None:
             label="constant velocity",
         )
         axis.set_title(f"target {split}")
-        axis.set_xlabel("merge-weight epochs (0: uniform = Averaging)")
+        axis.set_xlabel("merge-weight epochs (0: the start)")
         axis.set_ylabel("plan ADE (m)")
     axes[0][0].legend(fontsize=8)
     fig.suptitle(title)

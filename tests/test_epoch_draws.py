@@ -49,9 +49,11 @@ def _trained_sets(monkeypatch: pytest.MonkeyPatch) -> list[tuple[SampleSet, Any]
     seen: list[tuple[SampleSet, Any]] = []
     original = pretrain._train_epoch
 
-    def recording(model, stage, train, batch_size, shuffler, optimizer, device, forecasts):
+    def recording(model, stage, train, batch_size, shuffler, optimizer, device, forecasts, *rest):
         seen.append((train, forecasts))
-        return original(model, stage, train, batch_size, shuffler, optimizer, device, forecasts)
+        return original(
+            model, stage, train, batch_size, shuffler, optimizer, device, forecasts, *rest
+        )
 
     monkeypatch.setattr(pretrain, "_train_epoch", recording)
     return seen

@@ -16,7 +16,7 @@ at torch's default two threads, under a load average of ~20 on 2 cores, the same
 8-15x slower per step than at one (measured; README, Benchmarks).
 
     .venv/bin/python benchmarks/bench_merge_job.py [--members 50] [--threads 2] [--no-early-stop]
-        [--epochs N] [--finetune-epochs N] [--profile]
+        [--epochs N] [--finetune-epochs N] [--param NAME=JSON] [--profile]
 """
 
 from __future__ import annotations
@@ -38,6 +38,7 @@ from collections import Counter
 from pathlib import Path
 
 import torch
+from bench_new_site import add_job_parameters, job_parameters
 from served import served
 
 from immp_core.checkpoints import Checkpoint, CheckpointMeta, checkpoint_to_bytes, load_checkpoint
@@ -97,6 +98,7 @@ def main() -> None:
     parser.add_argument("--no-early-stop", action="store_true", help="run every epoch")
     parser.add_argument("--epochs", type=int, help="merge epochs (default: the API's)")
     parser.add_argument("--finetune-epochs", type=int, help="fine-tune epochs (default: the API's)")
+    add_job_parameters(parser)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
@@ -108,6 +110,7 @@ def main() -> None:
         for name, value in (("epochs", args.epochs), ("finetune_epochs", args.finetune_epochs))
         if value is not None
     }
+    overrides.update(job_parameters(args).get("params", {}))
     epochs = {**defaults, **overrides}
     if args.no_early_stop:
         overrides["patience"] = max(1, epochs["epochs"], epochs["finetune_epochs"])

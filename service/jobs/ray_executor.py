@@ -103,6 +103,8 @@ class RayExecutor(Dispatcher):
         with self._lock:
             run = self._runs.get(job_id)
         if run is not None and run.stream is not None:
+            # The grace before its worker is killed (`_stop_lost`) counts from here.
+            run.stop_asked_at = time.monotonic()
             self._ray.cancel(run.stream)
         self._wake.set()
 
@@ -222,6 +224,11 @@ class RayExecutor(Dispatcher):
         except ray.exceptions.TaskCancelledError:
             self._cancelled(run, reporter)
         except ray.exceptions.RayError as exc:
+            if run.stop_asked_at is not None and self._cancelled_here(run):
+                # A cancel whose task did not stop in its grace had its worker killed
+                # (`_stop_lost`): that ends as a crash, and the job is stopped all the same.
+                stopped(self.store, run.job_id, run.owner, reporter)
+                return
             # The node or worker running the task died, or its objects were lost.
             self._lost(run, f"its Ray task was lost ({type(exc).__name__}: {_first_line(exc)})")
         except ImmpError as exc:  # the job's files or rows are not what it needs
@@ -233,11 +240,15 @@ class RayExecutor(Dispatcher):
             run.refs.clear()
 
     def _cancelled(self, run: _Run, reporter: JobReporter) -> None:
-        job = self.store.get_job(run.job_id)
-        if job.status is JobStatus.CANCELLED and job.owner == run.owner:
+        if self._cancelled_here(run):
             stopped(self.store, run.job_id, run.owner, reporter)
         elif not run.shutting_down:
             self._lost(run, "its Ray task was cancelled from outside this server")
+
+    def _cancelled_here(self, run: _Run) -> bool:
+        """Whether the job's row says cancelled, still under this run's claim."""
+        job = self.store.get_job(run.job_id)
+        return job.status is JobStatus.CANCELLED and job.owner == run.owner
 
     def _lost(self, run: _Run, why: str) -> None:
         job = self.store.get_job(run.job_id)

@@ -173,6 +173,8 @@ def pretrain_on_samples(
     for name, value in (("epochs", epochs), ("interval", interval), ("batch_size", batch_size)):
         if value < 1:
             raise InvalidParameterError(f"{name} must be at least 1, not {value}")
+    if ema_decay is not None and not 0.0 < ema_decay < 1.0:
+        raise InvalidParameterError(f"ema_decay must lie strictly between 0 and 1, not {ema_decay}")
     if val is None and lr_schedule is None:
         raise ValueError("only a replayed run (lr_schedule) can go without val")
     if len(train) == 0 or (val is not None and len(val) == 0):

@@ -133,3 +133,20 @@ def test_a_later_stage_trains_on_the_earlier_stage_s_average(tmp_path: Path) -> 
     for member in pool.last_stage_members():
         for name in forecaster:
             assert torch.equal(member.state[name], last_forecaster.state[name]), name
+
+
+def test_a_bad_decay_is_refused_before_the_pool_is_touched(tmp_path: Path) -> None:
+    train = load_split("zara1", "train").subset(np.arange(16))
+    with pytest.raises(InvalidParameterError, match="ema_decay"):
+        pretrain_on_samples(
+            "dipp",
+            "zara1",
+            train,
+            train,
+            tmp_path / "pool",
+            epochs=1,
+            interval=1,
+            seed=0,
+            ema_decay=1.0,
+        )
+    assert not (tmp_path / "pool").exists()

@@ -48,7 +48,7 @@ from immp_core.models.base import Planner
 from immp_core.models.registry import build
 from immp_core.pool import add_members, write_theta0
 from immp_core.run_conditions import run_conditions
-from immp_core.weight_average import WeightAverage
+from immp_core.weight_average import WeightAverage, check_decay
 
 # The selection rules of the pool, each keeping the epoch with the lowest value of a metric.
 BEST_SELECTIONS = {"best_ade": "ade", "best_fde": "fde", "best_cr": "cr", "best_mr": "mr"}
@@ -173,8 +173,8 @@ def pretrain_on_samples(
     for name, value in (("epochs", epochs), ("interval", interval), ("batch_size", batch_size)):
         if value < 1:
             raise InvalidParameterError(f"{name} must be at least 1, not {value}")
-    if ema_decay is not None and not 0.0 < ema_decay < 1.0:
-        raise InvalidParameterError(f"ema_decay must lie strictly between 0 and 1, not {ema_decay}")
+    if ema_decay is not None:
+        check_decay(ema_decay)  # before anything is written into the pool
     if val is None and lr_schedule is None:
         raise ValueError("only a replayed run (lr_schedule) can go without val")
     if len(train) == 0 or (val is not None and len(val) == 0):

@@ -20,12 +20,17 @@ import torch
 from immp_core.errors import InvalidParameterError
 
 
+def check_decay(decay: float) -> None:
+    """Refuse a decay outside (0, 1), where no average is defined."""
+    if not 0.0 < decay < 1.0:
+        raise InvalidParameterError(f"ema_decay must lie strictly between 0 and 1, not {decay}")
+
+
 class WeightAverage:
     """The running average of the `names` parameters of `model`, updated per step."""
 
     def __init__(self, model: torch.nn.Module, names: Iterable[str], decay: float) -> None:
-        if not 0.0 < decay < 1.0:
-            raise InvalidParameterError(f"ema_decay must lie strictly between 0 and 1, not {decay}")
+        check_decay(decay)
         wanted = set(names)
         self.params = [p for name, p in model.named_parameters() if name in wanted]
         # The unnormalised sum starts at zero: theta_0 itself holds no weight.

@@ -136,7 +136,7 @@ class LearnedMerge(MergeMethod):
         if len(context.train) == 0 and params["epochs"] + finetune_epochs > 0:
             raise InvalidParameterError("the target train split has no samples to learn from")
         vectors = context.task_vectors(params["granularity"])
-        weights, start_member = _initial_weights(context, vectors, params["init"])
+        weights, start_member, start_score = _initial_weights(context, vectors, params["init"])
         lr = params["lr"] if params["lr"] is not None else context.model.merge_lr
         optimizer = torch.optim.Adam([weights], lr=lr)
         scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
@@ -154,7 +154,11 @@ class LearnedMerge(MergeMethod):
         context.progress.plan(params["epochs"] * steps + finetuning)
 
         criterion = context.criterion
-        best_score = context.val_score(vectors.merge(weights.detach()))
+        best_score = (
+            context.val_score(vectors.merge(weights.detach()))
+            if start_score is None
+            else start_score  # the member start was scored while choosing it
+        )
         best_weights, best_epoch, stale = weights.detach().clone(), 0, 0
         history: list[dict[str, Any]] = [
             {
@@ -245,12 +249,13 @@ register(LearnedMerge())
 
 def _initial_weights(
     context: MergeContext, vectors: TaskVectors, init: str
-) -> tuple[torch.Tensor, int | None]:
-    """The (P, G) weights training starts from, and the member they sit on (best_member)."""
+) -> tuple[torch.Tensor, int | None, float | None]:
+    """The (P, G) weights training starts from and, for best_member, the member they sit
+    on and its val score."""
     pool_size, groups = context.pool_size, len(vectors.groups)
     if init == "uniform":
         start = torch.full((pool_size, groups), 1.0 / pool_size, device=context.device)
-        return start.requires_grad_(), None
+        return start.requires_grad_(), None, None
     scores = []
     for member in range(pool_size):
         one_hot = torch.zeros((pool_size, groups), device=context.device)
@@ -260,4 +265,4 @@ def _initial_weights(
     best = min(range(pool_size), key=scores.__getitem__)
     start = torch.zeros((pool_size, groups), device=context.device)
     start[best] = 1.0
-    return start.requires_grad_(), best
+    return start.requires_grad_(), best, scores[best]

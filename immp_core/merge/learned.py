@@ -136,7 +136,7 @@ class LearnedMerge(MergeMethod):
         if len(context.train) == 0 and params["epochs"] + finetune_epochs > 0:
             raise InvalidParameterError("the target train split has no samples to learn from")
         vectors = context.task_vectors(params["granularity"])
-        weights, start_member, start_score = _initial_weights(context, vectors, params["init"])
+        weights, start_member, best_score = _initial_weights(context, vectors, params["init"])
         lr = params["lr"] if params["lr"] is not None else context.model.merge_lr
         optimizer = torch.optim.Adam([weights], lr=lr)
         scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
@@ -154,11 +154,6 @@ class LearnedMerge(MergeMethod):
         context.progress.plan(params["epochs"] * steps + finetuning)
 
         criterion = context.criterion
-        best_score = (
-            context.val_score(vectors.merge(weights.detach()))
-            if start_score is None
-            else start_score  # the member start was scored while choosing it
-        )
         best_weights, best_epoch, stale = weights.detach().clone(), 0, 0
         history: list[dict[str, Any]] = [
             {
@@ -249,13 +244,13 @@ register(LearnedMerge())
 
 def _initial_weights(
     context: MergeContext, vectors: TaskVectors, init: str
-) -> tuple[torch.Tensor, int | None, float | None]:
-    """The (P, G) weights training starts from and, for best_member, the member they sit
-    on and its val score."""
+) -> tuple[torch.Tensor, int | None, float]:
+    """The (P, G) weights training starts from, the member they sit on (best_member only)
+    and their val score (for best_member, the one that chose the member)."""
     pool_size, groups = context.pool_size, len(vectors.groups)
     if init == "uniform":
         start = torch.full((pool_size, groups), 1.0 / pool_size, device=context.device)
-        return start.requires_grad_(), None, None
+        return start.requires_grad_(), None, context.val_score(vectors.merge(start))
     scores = []
     for member in range(pool_size):
         one_hot = torch.zeros((pool_size, groups), device=context.device)

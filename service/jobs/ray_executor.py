@@ -222,14 +222,11 @@ class RayExecutor(Dispatcher):
                     return
             self._lost(run, "its Ray task ended without an outcome")
         except ray.exceptions.TaskCancelledError:
-            self._cancelled(run, reporter)
+            if not run.shutting_down:
+                self._lost(run, "its Ray task was cancelled from outside this server")
         except ray.exceptions.RayError as exc:
-            if run.stop_asked_at is not None and self._cancelled_here(run):
-                # A cancel whose task did not stop in its grace had its worker killed
-                # (`_stop_lost`): that ends as a crash, and the job is stopped all the same.
-                stopped(self.store, run.job_id, run.owner, reporter)
-                return
-            # The node or worker running the task died, or its objects were lost.
+            # The node or worker running the task died, its objects were lost, or (after a
+            # cancel whose task outlived its grace, `_stop_lost`) its worker was killed.
             self._lost(run, f"its Ray task was lost ({type(exc).__name__}: {_first_line(exc)})")
         except ImmpError as exc:  # the job's files or rows are not what it needs
             fail(self.store, job.id, run.owner, reporter, f"{exc.code}: {exc.message}")
@@ -238,17 +235,19 @@ class RayExecutor(Dispatcher):
             self._lost(run, f"following its Ray task failed ({type(exc).__name__}: {exc})")
         finally:
             run.refs.clear()
+            self._stopped_if_cancelled(run, reporter)
 
-    def _cancelled(self, run: _Run, reporter: JobReporter) -> None:
-        if self._cancelled_here(run):
-            stopped(self.store, run.job_id, run.owner, reporter)
-        elif not run.shutting_down:
-            self._lost(run, "its Ray task was cancelled from outside this server")
+    def _stopped_if_cancelled(self, run: _Run, reporter: JobReporter) -> None:
+        """A cancelled job's follow ends with the line that its task stopped.
 
-    def _cancelled_here(self, run: _Run) -> bool:
-        """Whether the job's row says cancelled, still under this run's claim."""
+        Ray ends an interrupted generator task with TaskCancelledError, a killed worker's
+        with WorkerCrashedError, and now and then with a plain end of its stream; whichever
+        it is, a row still cancelled under this claim was stopped by the cancel. (Every end
+        this run wrote clears the owner, so the line is written once.)
+        """
         job = self.store.get_job(run.job_id)
-        return job.status is JobStatus.CANCELLED and job.owner == run.owner
+        if job.status is JobStatus.CANCELLED and job.owner == run.owner:
+            stopped(self.store, run.job_id, run.owner, reporter)
 
     def _lost(self, run: _Run, why: str) -> None:
         job = self.store.get_job(run.job_id)

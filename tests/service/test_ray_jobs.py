@@ -327,8 +327,9 @@ def test_cancel_reaches_the_ray_task(service, job_body) -> None:
     wait(service, [job_id], on_ray)
     r = service.http.post(f"/merge-jobs/{job_id}/cancel", headers=service.auth)
     assert r.status_code == 200 and r.json()["status"] == "cancelled", r.text
-    # Written only once the task has ended after the cancel: TaskCancelledError reached the
-    # server, or the task outlived its grace and its worker was killed.
+    # Written only once the task has ended after the cancel, however Ray ends it (each way
+    # is driven in test_ray_follow.py): TaskCancelledError, a plain end of the stream, or
+    # the task outlived its grace and its worker was killed.
     # 60 s once ran out on a slow, loaded 2-core machine; the bound is for an async event.
     (cancelled,) = wait(
         service, [job_id], lambda j: "stopped: cancelled on request" in j["log_tail"][-1], 180

@@ -2,7 +2,7 @@
 
 Ray ends a generator task that a cancel interrupted in one of several ways: most often
 TaskCancelledError, WorkerCrashedError once its worker was killed after the grace, and
-now and then (about 1 run in 15 of `test_ray_jobs.py`'s cancel on this machine) a plain
+now and then (6 of 52 runs of `test_ray_jobs.py`'s cancel test on this machine) a plain
 end of the stream, as if the task had returned. A real cluster cannot be made to pick
 one, so here the follower (`RayExecutor._follow`, on a real SQLite store and blob store)
 reads a scripted stream of the task's own events in place of Ray's: the one stand-in is

@@ -213,8 +213,6 @@ class RayExecutor(Dispatcher):
                 elif event.kind == "succeeded":
                     assert event.outcome is not None  # a succeeded event carries it
                     succeed(self.store, self.blobs, job.id, run.owner, reporter, event.outcome)
-                elif event.kind == "cancelled":
-                    stopped(self.store, job.id, run.owner, reporter)
                 elif event.kind == "failed":
                     reporter.lines.extend(event.details)
                     fail(self.store, job.id, run.owner, reporter, event.text)
@@ -241,9 +239,10 @@ class RayExecutor(Dispatcher):
         """A cancelled job's follow ends with the line that its task stopped.
 
         Ray ends an interrupted generator task with TaskCancelledError, a killed worker's
-        with WorkerCrashedError, and now and then with a plain end of its stream; whichever
-        it is, a row still cancelled under this claim was stopped by the cancel. (Every end
-        this run wrote clears the owner, so the line is written once.)
+        with WorkerCrashedError, and now and then with a plain end of its stream (the task
+        may also say "cancelled" itself); whichever it is, a row still cancelled under this
+        claim was stopped by the cancel. (Every end this run wrote clears the owner, so the
+        line is written once.)
         """
         job = self.store.get_job(run.job_id)
         if job.status is JobStatus.CANCELLED and job.owner == run.owner:

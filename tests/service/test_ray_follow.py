@@ -12,7 +12,7 @@ Ray's client (submit, put, get, cancel), nothing of the follower itself.
 from __future__ import annotations
 
 import types
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from datetime import timedelta
 from typing import Any
 
@@ -29,9 +29,9 @@ from service.stores.records import JobStatus, NewCheckpoint, NewDataset
 LEASE = timedelta(minutes=5)
 STOPPED = "stopped: cancelled on request"
 
-# What a scripted task does after its first event: `end(executor, job_id)` then ends the
-# stream by returning or raising.
-Ending = Callable[[RayExecutor, str], None]
+# What a scripted task does after its first events: `end(executor, job_id)` gives its last
+# events, or raises, and the stream ends.
+Ending = Callable[[RayExecutor, str], Iterable[TaskEvent]]
 
 
 class ScriptedTask:
@@ -47,7 +47,7 @@ class ScriptedTask:
     def remote(self, job_id: str, *args: Any) -> Iterator[TaskEvent]:
         yield TaskEvent("log", "running on Ray node scripted")
         yield TaskEvent("progress", fraction=0.1, loss=1.0)
-        self.end(self.executor, job_id)
+        yield from self.end(self.executor, job_id)
 
 
 def ray_client(cancels: list[bool]) -> types.SimpleNamespace:
@@ -107,32 +107,36 @@ def follow(migrated, end: Ending) -> tuple[Any, list[bool]]:
     return store.get_job(job.id), cancels
 
 
-def cancelled_then(finish: Callable[[], None]) -> Ending:
+def cancelled_then(finish: Callable[[], Iterable[TaskEvent]]) -> Ending:
     """The user cancels (as `POST /merge-jobs/{id}/cancel` does), then the stream ends."""
 
-    def end(executor: RayExecutor, job_id: str) -> None:
+    def end(executor: RayExecutor, job_id: str) -> Iterable[TaskEvent]:
         cancel_job(executor.store, executor, job_id)
-        finish()
+        return finish()
 
     return end
 
 
-def plain_end() -> None:
-    return None
+def plain_end() -> Iterable[TaskEvent]:
+    return []
 
 
-def task_cancelled() -> None:
+def its_own_cancelled_event() -> Iterable[TaskEvent]:
+    return [TaskEvent("cancelled")]
+
+
+def task_cancelled() -> Iterable[TaskEvent]:
     raise ray.exceptions.TaskCancelledError()
 
 
-def worker_killed() -> None:
+def worker_killed() -> Iterable[TaskEvent]:
     raise ray.exceptions.WorkerCrashedError()
 
 
 @pytest.mark.parametrize(
     "finish",
-    [plain_end, task_cancelled, worker_killed],
-    ids=["end of stream", "TaskCancelledError", "worker killed"],
+    [plain_end, its_own_cancelled_event, task_cancelled, worker_killed],
+    ids=["end of stream", "the task's cancelled event", "TaskCancelledError", "worker killed"],
 )
 def test_a_cancelled_job_says_its_task_stopped_however_ray_ends_it(migrated, finish) -> None:
     job, cancels = follow(migrated, cancelled_then(finish))
@@ -145,7 +149,7 @@ def test_a_cancelled_job_says_its_task_stopped_however_ray_ends_it(migrated, fin
 
 
 def test_a_stream_that_ends_without_an_outcome_or_a_cancel_requeues_the_job(migrated) -> None:
-    job, cancels = follow(migrated, lambda executor, job_id: None)
+    job, cancels = follow(migrated, lambda executor, job_id: [])
     assert job.status is JobStatus.QUEUED and job.attempts == 1
     assert "its Ray task ended without an outcome; re-queued for attempt 2" in job.log
     assert STOPPED not in job.log and cancels == []

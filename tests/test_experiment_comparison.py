@@ -9,22 +9,34 @@ import pytest
 from immp_core.cli import main
 from immp_core.errors import InvalidParameterError
 from immp_core.experiment.budget import Budget
-from immp_core.experiment.comparison import bar_verdict, comparison_markdown, load_setting
+from immp_core.experiment.comparison import (
+    bar_verdict,
+    comparison_markdown,
+    load_setting,
+    load_settings,
+)
 from immp_core.experiment.report import write_reports
 from immp_core.experiment.runner import ExperimentResult, MethodRun
 
 CV_ADE, CV_FDE = 0.5, 1.0
 
 
-def _folder(root: Path, target: str, ades: dict[str, tuple[float, int]], seeds: int) -> Path:
+def _folder(
+    root: Path,
+    target: str,
+    ades: dict[str, tuple[float, int]],
+    seeds: int,
+    budget: Budget | None = None,
+    name: str | None = None,
+) -> Path:
     """A folder as `immp experiment` writes it: CV at 0.5 / 1.0, each method at its ADE
     (FDE twice it) and inference cost on every seed."""
-    result = ExperimentResult(target, "dipp", list(range(seeds)), ["eth"], [], Budget())
+    result = ExperimentResult(target, "dipp", list(range(seeds)), ["eth"], [], budget or Budget())
     for seed in range(seeds):
         for method, (ade, cost) in {"constant_velocity": (CV_ADE, 1), **ades}.items():
             metrics = {"ade": ade, "fde": 2 * ade, "cr": 0.01, "mr": 0.5, "jerk": 0.1}
             result.runs.append(MethodRun(method, method.title(), seed, metrics, cost, 1.0))
-    folder = root / f"{target}-dipp"
+    folder = root / (name or f"{target}-dipp")
     write_reports(result, folder, command="immp experiment", wall_seconds=1)
     return folder
 
@@ -81,3 +93,20 @@ def test_the_command_writes_the_table_and_the_plot(
 def test_a_folder_without_results_is_refused_by_name(tmp_path: Path) -> None:
     with pytest.raises(InvalidParameterError, match=r"results: .*results\.json does not exist"):
         load_setting(tmp_path)
+
+
+def test_an_ablations_folders_are_told_apart_by_what_their_budgets_change(tmp_path: Path) -> None:
+    ades = {"immp_finetune": (0.4, 1)}
+    full = _folder(tmp_path, "thor", ades, 1, name="full")
+    ade_only = _folder(tmp_path, "thor", ades, 1, Budget(pool="best_ade"), name="ade-only")
+    other = _folder(tmp_path, "zara2", ades, 1)
+    names = [setting.name for setting in load_settings([full, ade_only, other])]
+    assert names == [
+        "thor-dipp (pool all_metrics_epochs)",
+        "thor-dipp (pool best_ade)",
+        "zara2-dipp",
+    ]
+    # the same budget twice (another pool, another commit): the folders tell them apart
+    again = _folder(tmp_path, "thor", ades, 1, name="again")
+    names = [setting.name for setting in load_settings([full, again])]
+    assert names == [f"thor-dipp ({full})", f"thor-dipp ({again})"]

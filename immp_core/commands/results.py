@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from immp_core.experiment.comparison import comparison_markdown, load_setting
+from immp_core.experiment.comparison import comparison_markdown, load_settings
 from immp_core.experiment.plots import plot_against_constant_velocity
 
 
@@ -21,7 +21,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def results(args: argparse.Namespace) -> int:
-    settings = [load_setting(folder) for folder in args.folders]
+    settings = load_settings(args.folders)
     text = comparison_markdown(settings)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)

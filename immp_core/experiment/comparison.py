@@ -9,7 +9,8 @@ constant velocity on the same test windows, and states the bar: IMMP + Finetune 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
 from functools import cached_property
 from pathlib import Path
 from typing import Any
@@ -70,6 +71,30 @@ def load_setting(folder: Path) -> Setting:
     if REFERENCE not in {row["method"] for row in payload.get("summary", [])}:
         raise InvalidParameterError(f"results: {path} has no constant velocity row")
     return Setting(f"{payload['target']}-{payload['architecture']}", payload)
+
+
+def load_settings(folders: Sequence[Path]) -> list[Setting]:
+    """Each folder's setting, named target-backbone. Settings that share that name (the
+    folders of an ablation) are told apart by the budget entries in which they differ, or,
+    where two of them share a budget too, by their folders."""
+    settings = [load_setting(folder) for folder in folders]
+    groups: dict[str, list[int]] = {}
+    for index, setting in enumerate(settings):
+        groups.setdefault(setting.name, []).append(index)
+    for name, indices in groups.items():
+        if len(indices) < 2:
+            continue
+        budgets = [settings[i].payload.get("budget", {}) for i in indices]
+        keys = list(dict.fromkeys(key for budget in budgets for key in budget))
+        differing = [
+            key for key in keys if len({json.dumps(budget.get(key)) for budget in budgets}) > 1
+        ]
+        labels = [", ".join(f"{key} {budget.get(key)}" for key in differing) for budget in budgets]
+        if len(set(labels)) < len(labels):
+            labels = [str(folders[i]) for i in indices]
+        for index, label in zip(indices, labels, strict=True):
+            settings[index] = replace(settings[index], name=f"{name} ({label})")
+    return settings
 
 
 def _cell(setting: Setting, method: str, metric: str) -> str:

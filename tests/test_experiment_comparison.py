@@ -64,6 +64,13 @@ def test_the_bar_needs_five_percent_the_best_x1_row_and_three_seeds(tmp_path: Pa
     assert bar_verdict(load_setting(short)).endswith("**bar missed**")
     one_seed = _folder(tmp_path, "e", {"immp_finetune": (0.4, 1)}, 1)
     assert bar_verdict(load_setting(one_seed)).endswith("bar met on fewer than 3 seeds")
+    # IMMP's own merges are not rivals: a fine-tune not kept leaves IMMP + Finetune equal
+    # to the merge, and a granularity ablation's merges are IMMP too
+    own = {"immp": (0.46, 1), "immp_parameter": (0.45, 1), "immp_finetune": (0.46, 1)}
+    assert bar_verdict(load_setting(_folder(tmp_path, "f", own, 3))).endswith("**bar met**")
+    # but a baseline whose name merely starts like it is one
+    other = {"immpish": (0.45, 1), "immp_finetune": (0.46, 1)}
+    assert bar_verdict(load_setting(_folder(tmp_path, "g", other, 3))).endswith("**bar missed**")
 
 
 def test_the_verdict_gives_the_ranking_summed_and_per_member(tmp_path: Path) -> None:

@@ -23,6 +23,10 @@ BAR_PERCENT = 5.0
 BAR_SEEDS = 3  # the bar is on the mean of this many seeds
 REFERENCE = "constant_velocity"
 CANDIDATE = "immp_finetune"
+# IMMP's own merge rows (module level and the granularity ablation's): IMMP + Finetune is
+# one of them fine-tuned, and is that merge itself wherever its fine-tune was not kept, so
+# they are not rivals (the bar names Target only, the adaptation and merging baselines).
+OWN_MERGE = "immp"
 
 
 @dataclass(frozen=True)
@@ -111,7 +115,8 @@ def _cell(setting: Setting, method: str, metric: str) -> str:
 
 def bar_verdict(setting: Setting) -> str:
     """Whether IMMP + Finetune is `BAR_PERCENT` below CV (ADE and FDE) and below every
-    other x1 method on mean ADE; the rows that beat it, and by how much, where not."""
+    other x1 method but IMMP's own merges on mean ADE; the rows that beat it, and by how
+    much, where not."""
     rows = setting.rows
     if CANDIDATE not in rows:
         return f"{setting.name}: no IMMP + Finetune row"
@@ -120,6 +125,7 @@ def bar_verdict(setting: Setting) -> str:
         row
         for method, row in rows.items()
         if method not in (CANDIDATE, REFERENCE) and row["cost"] == 1
+        if method != OWN_MERGE and not method.startswith(f"{OWN_MERGE}_")
         if row["ade"] <= rows[CANDIDATE]["ade"]
     ]
     met = ade <= -BAR_PERCENT and fde <= -BAR_PERCENT and not rivals

@@ -9,17 +9,13 @@ import time
 from pathlib import Path
 
 from immp_core.data.domains import load_split
-from immp_core.experiment.budget import (
-    FORECASTER_POOLS,
-    GRANULARITIES,
-    POOL_COMPOSITIONS,
-    Budget,
-)
+from immp_core.experiment.budget import FORECASTER_POOLS, POOL_COMPOSITIONS, Budget
 from immp_core.experiment.plots import plot_immp_ranking, plot_sample_plans, plot_weight_heatmap
 from immp_core.experiment.report import source_rankings, write_reports
 from immp_core.experiment.runner import ExperimentResult, run_experiment
 from immp_core.losses import IMITATION_LOSSES
 from immp_core.merge.learned import INIT_CHOICES, KEEP_CHOICES
+from immp_core.merge.task_vectors import GRANULARITIES
 from immp_core.models.registry import architecture_class
 
 

@@ -15,7 +15,6 @@ POOL_COMPOSITIONS = ("best_ade", "all_metrics", "all_metrics_epochs")
 # contributes its best-ADE checkpoint per source); "best_ade_epochs" is (F,P), the
 # forecaster's intermediate epochs too (its suppl.: forecaster best ADE + every C-th).
 FORECASTER_POOLS = ("best_ade", "best_ade_epochs")
-GRANULARITIES = ("model", "module", "parameter")
 
 
 @dataclass(frozen=True)

@@ -23,8 +23,10 @@ CORE_VERBS = (
     "merge",
     "experiment",
     "ranking",
+    "reference-reliability",
     "results",
     "merge-curve",
+    "source-ablation",
 )
 
 

@@ -8,13 +8,14 @@ import sys
 import time
 from pathlib import Path
 
+from immp_core.commands.merge_options import add_merge_weight_options
 from immp_core.data.domains import load_split
 from immp_core.experiment.budget import FORECASTER_POOLS, POOL_COMPOSITIONS, Budget
 from immp_core.experiment.plots import plot_immp_ranking, plot_sample_plans, plot_weight_heatmap
 from immp_core.experiment.report import source_rankings, write_reports
 from immp_core.experiment.runner import ExperimentResult, run_experiment
 from immp_core.losses import IMITATION_LOSSES
-from immp_core.merge.learned import INIT_CHOICES, KEEP_CHOICES
+from immp_core.merge.learned import KEEP_CHOICES
 from immp_core.merge.task_vectors import GRANULARITIES
 from immp_core.models.registry import architecture_class
 
@@ -59,22 +60,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         parser.add_argument(
             f"--{name.replace('_', '-')}", type=int, default=getattr(defaults, name)
         )
-    parser.add_argument(
-        "--merge-lr", type=float, default=None, help="IMMP weight rate (default: the backbone's)"
-    )
+    add_merge_weight_options(parser)
     parser.add_argument(
         "--merge-keep",
         choices=KEEP_CHOICES,
         default=defaults.merge_keep,
         help="IMMP weights kept: best on target val (early stopping) or last (every epoch at "
         "the constant rate, Alg. 1 as written)",
-    )
-    parser.add_argument(
-        "--merge-init",
-        choices=INIT_CHOICES,
-        default=defaults.merge_init,
-        help="where IMMP's weights start: uniform (1/|P| each, the reference code) or "
-        "best_member (the pool member best on target val)",
     )
     parser.add_argument(
         "--finetune-lr",

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from immp_core.commands.merge_options import add_merge_weight_options
 from immp_core.data.domains import load_split, sources_for
 from immp_core.device import resolve_device
 from immp_core.errors import InvalidParameterError
@@ -27,7 +28,6 @@ from immp_core.experiment.merge_curve import (
 )
 from immp_core.experiment.plots import plot_merge_curve
 from immp_core.experiment.runner import merge_pool
-from immp_core.merge.learned import INIT_CHOICES
 
 DEFAULT_EPOCHS = "0,1,2,3,4,6,8,12"
 
@@ -42,16 +42,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--epochs", default=DEFAULT_EPOCHS, help=f"merge-weight epochs to score ({DEFAULT_EPOCHS})"
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of batch order")
-    parser.add_argument(
-        "--merge-lr", type=float, default=None, help="IMMP weight rate (default: the backbone's)"
-    )
-    parser.add_argument(
-        "--merge-init",
-        choices=INIT_CHOICES,
-        default=Budget.merge_init,
-        help="where the weights start: best_member (the pool member best on target val) "
-        "or uniform (1/|P| each, Averaging)",
-    )
+    add_merge_weight_options(parser)
     parser.add_argument("--out", type=Path, required=True, help="folder for the json and png")
     parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if any)")
     parser.set_defaults(handler=curve)

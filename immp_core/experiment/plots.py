@@ -92,6 +92,33 @@ def plot_source_ranking(ranking: dict[str, Any], out: Path, title: str) -> None:
     plt.close(fig)
 
 
+def plot_source_ablation(payload: dict[str, Any], out: Path, title: str) -> None:
+    """A source's worth to the merge (val ADE lost without it) beside its summed weight in
+    the full merge and its zero-shot val ADE, most worth first; `payload`: a
+    `source_ablation` answer."""
+    worth = payload["worth"]["val"]
+    sources = sorted(worth, key=worth.__getitem__, reverse=True)
+    zero_shot = payload["zero_shot_val_ade"]
+    fig, axes = plt.subplots(1, 3, figsize=(16.5, 0.45 * len(sources) + 2.2), sharey=True)
+    positions = np.arange(len(sources))
+    axes[0].barh(positions, [worth[s] for s in sources], color="tab:green")
+    axes[0].axvline(0.0, color="black", linewidth=0.8)
+    axes[0].set_yticks(positions, sources)
+    axes[0].invert_yaxis()
+    axes[0].set_xlabel("val ADE lost by the merge without it (m)")
+    axes[1].barh(positions, [payload["total_weight"].get(s, 0.0) for s in sources])
+    axes[1].set_xlabel("learned merge weight, summed per source")
+    axes[2].barh(positions, [zero_shot.get(s, np.nan) for s in sources], color="tab:orange")
+    axes[2].set_xlabel("zero-shot ADE on the target val split (m)")
+    fig.suptitle(
+        f"{title}: Spearman rho against worth: weight {rho_text(payload['weight_vs_worth'])}, "
+        f"zero-shot {rho_text(payload['zero_shot_vs_worth'])}"
+    )
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
 def plot_immp_ranking(rankings: list[dict[str, Any]], out: Path, title: str) -> bool:
     """`plot_source_ranking` of the first module-level IMMP run (its seed in the title);
     False where there is none."""

@@ -63,6 +63,8 @@ def test_each_merge_leaves_out_its_source(
     worth = [payload["worth"]["val"][s] for s in SOURCES]
     weight = [payload["total_weight"][s] for s in SOURCES]
     assert payload["weight_vs_worth"] == spearman(weight, worth)
+    per_member = [payload["weight_per_member"][s] for s in SOURCES]
+    assert payload["weight_per_member_vs_worth"] == spearman(per_member, worth)
     assert payload["zero_shot_vs_worth"] == spearman([-zero_shot[s] for s in SOURCES], worth)
 
 

@@ -74,17 +74,19 @@ def ablation(args: argparse.Namespace) -> int:
     )
     bar.close()
     header = f"{'source':24s} {'worth val':>10s} {'worth test':>11s} {'Σw':>7s}"
-    print(f"{header} {'zero-shot val':>14s}")
+    print(f"{header} {'w per member':>13s} {'zero-shot val':>14s}")
     for source in sorted(payload["sources"], key=lambda s: -payload["worth"]["val"][s]):
         print(
             f"{source:24s} {payload['worth']['val'][source]:+10.4f} "
             f"{payload['worth']['test'][source]:+11.4f} "
             f"{payload['total_weight'].get(source, 0.0):7.3f} "
+            f"{payload['weight_per_member'].get(source, 0.0):13.3f} "
             f"{payload['zero_shot_val_ade'].get(source, float('nan')):14.4f}"
         )
     print(
         "Spearman rho against the worth on val: summed weight "
-        f"{rho_text(payload['weight_vs_worth'])}, zero-shot val ADE "
+        f"{rho_text(payload['weight_vs_worth'])}, weight per member "
+        f"{rho_text(payload['weight_per_member_vs_worth'])}, zero-shot val ADE "
         f"{rho_text(payload['zero_shot_vs_worth'])}; weight against zero-shot (Fig. 3) "
         f"{rho_text(payload['weight_vs_zero_shot'])}; worth on val against on test "
         f"{rho_text(payload['val_worth_vs_test_worth'])}"

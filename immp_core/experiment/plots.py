@@ -111,8 +111,10 @@ def plot_source_ablation(payload: dict[str, Any], out: Path, title: str) -> None
     axes[2].barh(positions, [zero_shot.get(s, np.nan) for s in sources], color="tab:orange")
     axes[2].set_xlabel("zero-shot ADE on the target val split (m)")
     fig.suptitle(
-        f"{title}: Spearman rho against worth: weight {rho_text(payload['weight_vs_worth'])}, "
-        f"zero-shot {rho_text(payload['zero_shot_vs_worth'])}"
+        f"{title}: Spearman rho against worth: summed weight "
+        f"{rho_text(payload['weight_vs_worth'])}, per member "
+        f"{rho_text(payload['weight_per_member_vs_worth'])}, zero-shot "
+        f"{rho_text(payload['zero_shot_vs_worth'])}"
     )
     fig.tight_layout()
     fig.savefig(out, dpi=110)

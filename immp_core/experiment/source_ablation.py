@@ -21,7 +21,7 @@ import torch
 from immp_core.data.samples import SampleSet
 from immp_core.evaluate import evaluate
 from immp_core.experiment.budget import Budget
-from immp_core.experiment.ranking import spearman, summed_weights
+from immp_core.experiment.ranking import source_ranking, spearman
 from immp_core.merge import run_merge
 from immp_core.pool import Pool
 
@@ -77,8 +77,10 @@ def source_ablation(
         if on_merge is not None:
             on_merge(source, without[source])
     worth = {name: {s: without[s][name] - full[name] for s in sources} for name in SPLITS}
-    total_weight = {s: float(sum(g.values())) for s, g in summed_weights(weights).items()}
-    weight = [total_weight.get(s, 0.0) for s in sources]
+    # Fig. 3's sums, and the weight per member (which member counts do not sway).
+    ranking = source_ranking(weights, zero_shot_val_ade, pool.last_stage)
+    total_weight, per_member = ranking["total_weight"], ranking["weight_per_member"]
+    worth_on_val = [worth["val"][s] for s in sources]
     scored = [s for s in sources if s in zero_shot_val_ade]
     return {
         "sources": sources,
@@ -86,17 +88,17 @@ def source_ablation(
         "without": without,
         "worth": worth,
         "total_weight": total_weight,
+        "weight_per_member": per_member,
         "zero_shot_val_ade": {s: float(zero_shot_val_ade[s]) for s in scored},
-        # Higher summed weight against more worth; lower zero-shot ADE against more worth.
-        "weight_vs_worth": spearman(weight, [worth["val"][s] for s in sources]),
+        # Higher weight against more worth; lower zero-shot ADE against more worth.
+        "weight_vs_worth": spearman([total_weight.get(s, 0.0) for s in sources], worth_on_val),
+        "weight_per_member_vs_worth": spearman(
+            [per_member.get(s, 0.0) for s in sources], worth_on_val
+        ),
         "zero_shot_vs_worth": spearman(
             [-zero_shot_val_ade[s] for s in scored], [worth["val"][s] for s in scored]
         ),
-        "weight_vs_zero_shot": spearman(
-            [total_weight.get(s, 0.0) for s in scored], [-zero_shot_val_ade[s] for s in scored]
-        ),
-        "val_worth_vs_test_worth": spearman(
-            [worth["val"][s] for s in sources], [worth["test"][s] for s in sources]
-        ),
+        "weight_vs_zero_shot": ranking["spearman"],
+        "val_worth_vs_test_worth": spearman(worth_on_val, [worth["test"][s] for s in sources]),
         "merge_params": {k: v for k, v in params.items() if isinstance(v, int | float | str)},
     }

@@ -121,14 +121,18 @@ def _walk(zoo: ZooClient, epochs: int | None) -> str:
     metrics = model["metrics"]["target_test"]
     best = model["metrics"]["best_member"]
     change = metrics["change_vs"]["constant_velocity"]
-    print(f"   target test ({metrics['samples']} samples):  ADE    FDE    MR     CR")
-    for name, values in (
+    rows = (
         ("merged", metrics["merged"]),
         ("constant velocity", metrics["constant_velocity"]),
         (f"best member on val ({best['label']})", metrics["best_member"]),
-    ):
+    )
+    title = f"target test ({metrics['samples']} samples):"
+    # Wide enough for the longest name, so every figure sits under its column's name.
+    width = max(len(title), *(len(name) for name, _ in rows)) + 2
+    print(f"   {title:{width}s}{'ADE':7s}{'FDE':7s}{'MR':7s}CR")
+    for name, values in rows:
         print(
-            f"   {name:34s}{values['ade']:.3f}  {values['fde']:.3f}  {values['mr']:.3f}  "
+            f"   {name:{width}s}{values['ade']:<7.3f}{values['fde']:<7.3f}{values['mr']:<7.3f}"
             f"{values['cr']:.4f}"
         )
     if change is not None:

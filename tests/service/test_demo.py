@@ -54,4 +54,14 @@ def test_demo_merges_the_architecture_most_members_share(service_env, pools, cap
     assert change is not None, printed
     expected = 100 * (test_metrics["merged"]["ade"] / test_metrics["constant_velocity"]["ade"] - 1)
     assert float(change.group(1)) == pytest.approx(expected, abs=0.06)
+    # Each row's ADE sits under the header's ADE, however long the best member's label.
+    lines = printed.splitlines()
+    column = next(line for line in lines if "target test (" in line).index("ADE")
+    for name, key in (
+        ("merged", "merged"),
+        ("constant velocity", "constant_velocity"),
+        ("best member on val (", "best_member"),
+    ):
+        row = next(line for line in lines if line.strip().startswith(name))
+        assert row[column:].split()[0] == f"{test_metrics[key]['ade']:.3f}", printed
     assert "5. POST /plan" in printed

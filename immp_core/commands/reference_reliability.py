@@ -11,7 +11,7 @@ import argparse
 import json
 from pathlib import Path
 
-from immp_core.data.domains import get_domain, load_split
+from immp_core.data.domains import load_split, shares_recordings
 from immp_core.device import resolve_device
 from immp_core.errors import InvalidParameterError
 from immp_core.experiment.ranking import rho_text
@@ -58,10 +58,7 @@ def reliability(args: argparse.Namespace) -> int:
     recorded = {str(folder): _recorded_scores(folder, args.target) for folder in args.recorded}
     best = load_pool(args.pool_dir, selections=["best_ade"]).last_stage_members()
     # A source that shares a recording with the target would be scored on its own data.
-    target_recordings = get_domain(args.target).recordings()
-    leaking = sorted(
-        {m.meta.domain for m in best if get_domain(m.meta.domain).recordings() & target_recordings}
-    )
+    leaking = sorted({m.meta.domain for m in best if shares_recordings(m.meta.domain, args.target)})
     if leaking:
         raise InvalidParameterError(
             f"--pool-dir: {args.pool_dir} holds {', '.join(leaking)}, which shares recordings "

@@ -139,14 +139,18 @@ def get_domain(name: str) -> Domain:
     return registry[name]
 
 
+def shares_recordings(name: str, target: str) -> bool:
+    """Whether domain `name` reads any recording that `target` reads."""
+    return bool(get_domain(name).recordings() & get_domain(target).recordings())
+
+
 def sources_for(target: str) -> list[str]:
     """Every leave-one-out set or other domain that shares no recording with `target`."""
-    target_recordings = get_domain(target).recordings()
     return [
         d.name
         for d in _registry().values()
         if d.kind != "scene" or d.name == "thor"
-        if d.name != target and not (d.recordings() & target_recordings)
+        if d.name != target and not shares_recordings(d.name, target)
     ]
 
 

@@ -85,7 +85,8 @@ def reference_reliability(
     sources = sorted(val)
     val_ade = {s: float(val[s].mean()) for s in sources}
     test_ade = {s: float(test[s].mean()) for s in sources}
-    rhos = replica_agreement(val, agent_clusters(splits["val"]), draws, seed)
+    clusters = agent_clusters(splits["val"])
+    rhos = replica_agreement(val, clusters, draws, seed)
     defined = rhos[~np.isnan(rhos)]
     other_builds = {}
     for name, scores in (recorded or {}).items():
@@ -94,7 +95,7 @@ def reference_reliability(
     return {
         "val_ade": val_ade,
         "test_ade": test_ade,
-        "val_agents": int(agent_clusters(splits["val"]).max()) + 1,
+        "val_agents": int(clusters.max()) + 1,
         "val_test_spearman": spearman(
             [val_ade[s] for s in sources], [test_ade[s] for s in sources]
         ),

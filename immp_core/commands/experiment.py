@@ -95,6 +95,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="build a pool per seed under that seed (POOL_DIR/seed-S), so the spread "
         "includes the pool's; default: one pool (seed 0) shared by every seed",
     )
+    parser.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="seeds run at once, each in a process of its own with its share of the torch "
+        "threads (default 1: one seed after another); a seed computes what it would alone "
+        "at the same thread count",
+    )
     parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if any)")
     parser.set_defaults(handler=experiment)
 
@@ -120,6 +128,9 @@ def experiment(args: argparse.Namespace) -> int:
     )
     if args.seeds < 1:
         print("immp: error: --seeds must be at least 1", file=sys.stderr)
+        return 2
+    if args.jobs < 1:
+        print("immp: error: --jobs must be at least 1", file=sys.stderr)
         return 2
     if not 0.0 <= args.finetune_blend <= 1.0:
         print("immp: error: --finetune-blend must lie in [0, 1]", file=sys.stderr)
@@ -147,6 +158,7 @@ def experiment(args: argparse.Namespace) -> int:
         config={"imitation_loss": args.imitation_loss},
         device=args.device,
         pool_per_seed=args.pool_per_seed,
+        jobs=args.jobs,
         on_seed_done=write_folder,
     )
     print((args.out / "results.md").read_text())

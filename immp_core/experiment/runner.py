@@ -36,6 +36,7 @@ from immp_core.models.base import Planner
 from immp_core.models.registry import architecture_class
 from immp_core.pool import Pool, load_pool, read_manifest, write_theta0
 from immp_core.pretrain import initial_checkpoint, pretrain_domain
+from immp_core.processes import map_in_processes
 
 # Table rows in the paper's order: (key, label).
 METHODS = (
@@ -156,6 +157,144 @@ class SeedPool:
     directory: Path | None = None  # where it lies (Domain Generalization is kept beside it)
 
 
+def _seed_pool(
+    architecture: str,
+    target: str,
+    directory: Path,
+    pool_seed: int,
+    *,
+    build: bool,
+    budget: Budget,
+    device: torch.device,
+    config: dict[str, Any] | None,
+    splits: dict[str, Any],
+) -> tuple[SeedPool, float]:
+    """The pool in `directory` as the seeds use it (pre-merged first if `build`); seconds
+    spent pre-merging."""
+    sources = sources_for(target)
+    seconds = (
+        build_pool(architecture, target, directory, budget, device, config, pool_seed)
+        if build
+        else 0.0
+    )
+    best = load_pool(directory, domains=sources, selections=["best_ade"]).last_stage_members()
+    seed_pool = SeedPool(
+        pool_seed,
+        merge_pool(directory, sources, budget),
+        best,
+        zero_shot_val_ade(best, splits, device),
+        directory,
+    )
+    return seed_pool, seconds
+
+
+@dataclass
+class SeedOutcome:
+    """Everything one seed adds to the result."""
+
+    seed: int
+    pool_seed: int
+    runs: list[MethodRun]
+    plans: dict[str, torch.Tensor]  # test plans, for the first seed only
+    source_val_ade: dict[str, float]
+    pool_seconds: float = 0.0
+
+
+class _Recorder:
+    """Scores each row on the target test split as the seed produces it (`Recorder`)."""
+
+    def __init__(self, name: str, test: Any, device: torch.device, *, keep_plans: bool) -> None:
+        self.name, self.test, self.device, self.keep_plans = name, test, device, keep_plans
+        self.runs: list[MethodRun] = []
+        self.plans: dict[str, torch.Tensor] = {}
+
+    def __call__(
+        self,
+        key: str,
+        label: str,
+        seed: int,
+        model: nn.Module | PlanFunction,
+        cost: int,
+        started: float,
+        weights: dict[str, dict[str, float]] | None = None,
+        choices: dict[str, Any] | None = None,
+    ) -> None:
+        metrics = evaluate(model, self.test, device=self.device)
+        seconds = time.perf_counter() - started
+        self.runs.append(MethodRun(key, label, seed, metrics, cost, seconds, weights, choices))
+        print(
+            f"[{self.name} seed {seed}] {label:<28} ADE {metrics['ade']:.4f} "
+            f"FDE {metrics['fde']:.4f} CR {metrics['cr']:.2e} MR {metrics['mr']:.3f}",
+            flush=True,
+        )
+        if self.keep_plans:
+            self.plans[label] = _test_plans(model, self.test, self.device)
+
+
+@dataclass(frozen=True)
+class SeedTask:
+    """One seed for a worker process: what it needs to load its pool and run every row."""
+
+    target: str
+    architecture: str
+    seed: int
+    pool_dir: Path
+    pool_seed: int
+    build_pool: bool  # a pool of its own (a pool per seed); a shared one is built already
+    budget: Budget
+    granularities: tuple[str, ...]
+    config: dict[str, Any] | None
+    device: str | None
+    keep_plans: bool
+
+
+def _seed_in_process(task: SeedTask) -> SeedOutcome:
+    """`SeedTask` in a worker: load (or build) its pool, run the seed, hand back its rows."""
+    device = resolve_device(task.device)
+    splits = load_domain(task.target)
+    seed_pool, seconds = _seed_pool(
+        task.architecture,
+        task.target,
+        task.pool_dir,
+        task.pool_seed,
+        build=task.build_pool,
+        budget=task.budget,
+        device=device,
+        config=task.config,
+        splits=splits,
+    )
+    outcome = _seed_outcome(
+        task.seed,
+        seed_pool,
+        splits,
+        sources_for(task.target),
+        task.budget,
+        task.granularities,
+        device,
+        f"{task.target}/{task.architecture}",
+        keep_plans=task.keep_plans,
+    )
+    outcome.pool_seconds = seconds
+    return outcome
+
+
+def _seed_outcome(
+    seed: int,
+    seed_pool: SeedPool,
+    splits: dict[str, Any],
+    sources: list[str],
+    budget: Budget,
+    granularities: Sequence[str],
+    device: torch.device,
+    name: str,
+    *,
+    keep_plans: bool,
+) -> SeedOutcome:
+    record = _Recorder(name, splits["test"], device, keep_plans=keep_plans)
+    _run_seed(seed, seed_pool, splits, sources, budget, granularities, device, record)
+    return SeedOutcome(seed, seed_pool.seed, record.runs, record.plans, seed_pool.source_val_ade)
+
+
 def run_experiment(
     target: str,
     architecture: str,
@@ -167,12 +306,17 @@ def run_experiment(
     config: dict[str, Any] | None = None,
     device: str | None = None,
     pool_per_seed: bool = False,
+    jobs: int = 1,
     on_seed_done: Callable[[ExperimentResult], None] | None = None,
 ) -> ExperimentResult:
     """Every method of `METHODS` (+ IMMP at extra granularities) for each seed.
 
     `pool_per_seed` builds (or reuses) the pool of seed s in `pool_dir/seed-s` under seed
     s; otherwise every seed shares the pool in `pool_dir`, built under `POOL_SEED`.
+    With `jobs` > 1 the seeds run in that many worker processes at once, the torch
+    threads shared out between them (`immp_core.processes`); a shared pool is built
+    first, here, and a pool per seed by its seed's worker. Each seed computes what it
+    would alone at the same thread count.
     `result.seeds` lists the seeds done so far; `on_seed_done` sees the result after
     each one (the command writes its folder then, so a run cut short keeps its seeds).
     """
@@ -180,72 +324,89 @@ def run_experiment(
     # The rate IMMP will use, so the reports say it even when the backbone chose it.
     budget = replace(budget, merge_lr=budget.merge_lr_for(architecture))
     splits = load_domain(target)
-    sources = sources_for(target)
+    name = f"{target}/{architecture}"
     pools: dict[int, SeedPool] = {}
-    pool_seconds = 0.0
 
-    def pool_for(seed: int) -> SeedPool:
-        nonlocal pool_seconds
+    def directory_of(pool_seed: int) -> Path:
+        return pool_dir / f"seed-{pool_seed}" if pool_per_seed else pool_dir
+
+    def pool_for(seed: int) -> tuple[SeedPool, float]:
         pool_seed = seed if pool_per_seed else POOL_SEED
-        if pool_seed not in pools:
-            directory = pool_dir / f"seed-{pool_seed}" if pool_per_seed else pool_dir
-            pool_seconds += build_pool(
-                architecture, target, directory, budget, target_device, config, pool_seed
-            )
-            best = load_pool(
-                directory, domains=sources, selections=["best_ade"]
-            ).last_stage_members()
-            pools[pool_seed] = SeedPool(
-                pool_seed,
-                merge_pool(directory, sources, budget),
-                best,
-                zero_shot_val_ade(best, splits, target_device),
-                directory,
-            )
-        return pools[pool_seed]
+        if pool_seed in pools:
+            return pools[pool_seed], 0.0
+        pools[pool_seed], seconds = _seed_pool(
+            architecture,
+            target,
+            directory_of(pool_seed),
+            pool_seed,
+            build=True,
+            budget=budget,
+            device=target_device,
+            config=config,
+            splits=splits,
+        )
+        return pools[pool_seed], seconds
 
-    first = pool_for(seeds[0])
+    first, first_seconds = pool_for(seeds[0])
     result = ExperimentResult(
         target,
         architecture,
         [],
-        sources,
+        sources_for(target),
         member_labels(first.pool.members),
         budget,
+        pool_seconds=first_seconds,
+        pool_seeds=[],
         config=dict(first.pool.theta0.config),
         source_val_ade=first.source_val_ade,
     )
 
-    def record(
-        key: str,
-        label: str,
-        seed: int,
-        model: nn.Module | PlanFunction,
-        cost: int,
-        started: float,
-        weights: dict[str, dict[str, float]] | None = None,
-        choices: dict[str, Any] | None = None,
-    ) -> None:
-        metrics = evaluate(model, splits["test"], device=target_device)
-        seconds = time.perf_counter() - started
-        result.runs.append(MethodRun(key, label, seed, metrics, cost, seconds, weights, choices))
-        print(
-            f"[{target}/{architecture} seed {seed}] {label:<28} ADE {metrics['ade']:.4f} "
-            f"FDE {metrics['fde']:.4f} CR {metrics['cr']:.2e} MR {metrics['mr']:.3f}",
-            flush=True,
-        )
-        if seed == seeds[0]:
-            result.plans[label] = _test_plans(model, splits["test"], target_device)
-
-    for seed in seeds:
-        seed_pool = pool_for(seed)
-        result.source_val_ade_per_seed[seed] = seed_pool.source_val_ade
-        _run_seed(seed, seed_pool, splits, sources, budget, granularities, target_device, record)
-        result.seeds.append(seed)
-        result.pool_seconds = pool_seconds
-        result.pool_seeds = sorted(pools)
+    def absorb(outcome: SeedOutcome) -> None:
+        result.runs = sorted([*result.runs, *outcome.runs], key=lambda r: seeds.index(r.seed))
+        if outcome.seed == seeds[0]:
+            result.plans = outcome.plans
+        result.source_val_ade_per_seed[outcome.seed] = outcome.source_val_ade
+        result.seeds = sorted([*result.seeds, outcome.seed], key=seeds.index)
+        result.pool_seeds = sorted({*result.pool_seeds, outcome.pool_seed})
+        result.pool_seconds += outcome.pool_seconds
         if on_seed_done is not None:
             on_seed_done(result)
+
+    if jobs == 1:
+        for seed in seeds:
+            seed_pool, seconds = pool_for(seed)
+            outcome = _seed_outcome(
+                seed,
+                seed_pool,
+                splits,
+                result.sources,
+                budget,
+                granularities,
+                target_device,
+                name,
+                keep_plans=seed == seeds[0],
+            )
+            outcome.pool_seconds = seconds  # 0 for a pool built or loaded before
+            absorb(outcome)
+        return result
+    tasks = [
+        SeedTask(
+            target,
+            architecture,
+            seed,
+            directory_of(seed if pool_per_seed else POOL_SEED),
+            seed if pool_per_seed else POOL_SEED,
+            pool_per_seed and seed != seeds[0],
+            budget,
+            tuple(granularities),
+            config,
+            device,
+            seed == seeds[0],
+        )
+        for seed in seeds
+    ]
+    for outcome in map_in_processes(_seed_in_process, tasks, jobs):
+        absorb(outcome)
     return result
 
 

@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from immp_core.cli import main
 from immp_core.errors import IncompatibleCheckpointsError
 from immp_core.experiment.budget import Budget
 from immp_core.experiment.runner import ExperimentResult, build_pool, run_experiment
@@ -102,3 +103,20 @@ def test_a_seed_that_fails_in_its_worker_fails_the_run(built_pool: Path, tmp_pat
             pool_per_seed=True,
             jobs=2,
         )
+
+
+@pytest.mark.parametrize(
+    ("option", "value", "message"),
+    [
+        ("--jobs", "0", "--jobs must be at least 1"),
+        ("--seeds", "0", "--seeds must be at least 1"),
+        ("--finetune-blend", "1.5", "--finetune-blend must lie in [0, 1]"),
+    ],
+)
+def test_the_command_refuses_a_bad_count_naming_it(
+    option: str, value: str, message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["experiment", "--target", TARGET, "--arch", "dipp", "--out", str(tmp_path / "out")]
+    assert main([*argv, option, value]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()  # nothing was started

@@ -38,7 +38,7 @@ from tqdm import tqdm
 
 from immp_core.checkpoints import SHARED_DOMAIN, Checkpoint, CheckpointMeta, state_sha256
 from immp_core.data.batch import iterate_batches
-from immp_core.data.domains import domain_names, load_split, sources_for
+from immp_core.data.domains import domain_names, load_split
 from immp_core.data.samples import SampleSet
 from immp_core.device import resolve_device
 from immp_core.epoch_draws import EpochDraws
@@ -54,6 +54,16 @@ from immp_core.weight_average import WeightAverage, check_decay
 BEST_SELECTIONS = {"best_ade": "ade", "best_fde": "fde", "best_cr": "cr", "best_mr": "mr"}
 # An earlier stage predicts something other than the plan (the paper: forecaster best ADE).
 EARLIER_STAGE_SELECTIONS = {"best_ade": "ade"}
+
+
+class MemberCollector:
+    """Where pre-merging can put its members instead of a pool folder: kept in memory, for a
+    worker process to hand back (`immp_core.source_pretraining`), which writes them into the
+    pool exactly as the run would have."""
+
+    def __init__(self) -> None:
+        self.members: list[Checkpoint] = []
+        self.trained_with: dict[str, Any] = {}
 
 
 def initial_checkpoint(
@@ -79,7 +89,7 @@ def initial_checkpoint(
 def pretrain_domain(
     architecture: str,
     domain: str,
-    out_dir: str | Path,
+    out_dir: str | Path | MemberCollector,
     *,
     epochs: int,
     interval: int,
@@ -97,7 +107,7 @@ def pretrain_domain(
 
     Each epoch trains on `epoch_samples` samples drawn afresh from the whole split under
     `seed` (`EpochDraws`; None or a number above the split's size: all of it). Returns
-    the files written, theta_0 first.
+    the files written, theta_0 first (none into a `MemberCollector`).
     """
     device = resolve_device(device)  # an unusable device is refused before the data is read
     train = source_train_split(domain)
@@ -128,22 +138,12 @@ def source_train_split(domain: str) -> SampleSet:
     return load_split(domain, "train")
 
 
-def pretrain_sources(
-    architecture: str, target: str, out_dir: str | Path, **kwargs: Any
-) -> dict[str, list[Path]]:
-    """`pretrain_domain` for every source of `target`, all into one pool; files per domain."""
-    return {
-        domain: pretrain_domain(architecture, domain, out_dir, **kwargs)
-        for domain in sources_for(target)
-    }
-
-
 def pretrain_on_samples(
     architecture: str,
     domain: str,
     train: SampleSet,
     val: SampleSet | None,
-    out_dir: str | Path,
+    out_dir: str | Path | MemberCollector,
     *,
     epochs: int,
     interval: int,
@@ -192,7 +192,7 @@ def pretrain_on_samples(
         else _replayed_epochs(model, lr_schedule)
     )
     # Refuse a pool of another theta_0 before spending any time on training.
-    theta0_path = write_theta0(out_dir, theta0)
+    theta0_path = None if isinstance(out_dir, MemberCollector) else write_theta0(out_dir, theta0)
     target = resolve_device(device)
     model.to(target)
     torch.manual_seed(seed)
@@ -279,6 +279,10 @@ def pretrain_on_samples(
             average.load_into_model()
     kept = [ckpt for _, ckpt in best.values()]
     made_with = run_conditions(target) | ({} if ema_decay is None else {"ema_decay": ema_decay})
+    if isinstance(out_dir, MemberCollector):
+        out_dir.members, out_dir.trained_with = kept + members, made_with
+        return []
+    assert theta0_path is not None
     written = add_members(out_dir, kept + members, trained_with=made_with)
     return [theta0_path, *written]
 

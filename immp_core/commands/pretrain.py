@@ -12,7 +12,8 @@ from pathlib import Path
 from immp_core.errors import InvalidParameterError
 from immp_core.experiment.budget import POOL_SEED, Budget
 from immp_core.models.registry import architecture_class
-from immp_core.pretrain import pretrain_domain, pretrain_sources
+from immp_core.pretrain import pretrain_domain
+from immp_core.source_pretraining import pretrain_sources
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -69,6 +70,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="validate and keep each stage's exponential moving average of weights, with "
         "this decay per step, e.g. 0.995 (default: off, the last step's weights)",
     )
+    parser.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="with --all-sources-for: domains pre-merged at once, each in a process of its own "
+        "with its share of the torch threads (default 1: one after another)",
+    )
     parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if any)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     parser.set_defaults(handler=run)
@@ -77,6 +85,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     # An unknown name fails here, before any data is built.
     architecture_class(args.arch)
+    if args.jobs < 1:
+        raise InvalidParameterError(f"--jobs must be at least 1, not {args.jobs}")
     options = {
         "epochs": args.epochs,
         "interval": Budget().pool_interval(args.arch) if args.interval is None else args.interval,
@@ -92,7 +102,9 @@ def run(args: argparse.Namespace) -> int:
     if args.domain is not None:
         written = {args.domain: pretrain_domain(args.arch, args.domain, args.out, **options)}
     else:
-        written = pretrain_sources(args.arch, args.all_sources_for, args.out, **options)
+        written = pretrain_sources(
+            args.arch, args.all_sources_for, args.out, jobs=args.jobs, **options
+        )
     for domain, paths in written.items():
         print(f"{domain}: {len(paths)} files in {args.out}")
     return 0

@@ -35,8 +35,9 @@ from immp_core.merge.ensemble import ensemble_avg, ensemble_wta
 from immp_core.models.base import Planner
 from immp_core.models.registry import architecture_class
 from immp_core.pool import Pool, load_pool, read_manifest, write_theta0
-from immp_core.pretrain import initial_checkpoint, pretrain_domain
+from immp_core.pretrain import initial_checkpoint
 from immp_core.processes import map_in_processes
+from immp_core.source_pretraining import pretrain_domains
 
 # Table rows in the paper's order: (key, label).
 METHODS = (
@@ -97,8 +98,10 @@ def build_pool(
     device: torch.device,
     config: dict[str, Any] | None = None,
     pool_seed: int = POOL_SEED,
+    jobs: int = 1,
 ) -> float:
-    """Pre-merge every source of `target` that the pool does not hold yet; seconds spent.
+    """Pre-merge every source of `target` that the pool does not hold yet, `jobs` at a
+    time (`pretrain_domains`); seconds spent.
 
     A pool built under another config, architecture or seed is refused up front rather
     than reused: its theta_0 differs from the one this experiment would start from.
@@ -118,21 +121,19 @@ def build_pool(
                 f"pool {pool_dir} holds no {'/'.join(missing)} checkpoints of '{source}' "
                 "(made before pre-merging kept them): rebuild it in a new --pool-dir"
             )
-    for source in sources_for(target):
-        if source in held:
-            continue
-        pretrain_domain(
-            architecture,
-            source,
-            pool_dir,
-            epochs=budget.pretrain_epochs,
-            interval=budget.pool_interval(architecture),
-            seed=pool_seed,
-            config=config,
-            batch_size=budget.batch_size,
-            epoch_samples=budget.epoch_samples,
-            device=device,
-        )
+    pretrain_domains(
+        architecture,
+        [source for source in sources_for(target) if source not in held],
+        pool_dir,
+        jobs=jobs,
+        epochs=budget.pretrain_epochs,
+        interval=budget.pool_interval(architecture),
+        seed=pool_seed,
+        config=config,
+        batch_size=budget.batch_size,
+        epoch_samples=budget.epoch_samples,
+        device=device,
+    )
     return time.perf_counter() - start
 
 
@@ -168,12 +169,13 @@ def _seed_pool(
     device: torch.device,
     config: dict[str, Any] | None,
     splits: dict[str, Any],
+    jobs: int = 1,
 ) -> tuple[SeedPool, float]:
-    """The pool in `directory` as the seeds use it (pre-merged first if `build`); seconds
-    spent pre-merging."""
+    """The pool in `directory` as the seeds use it (pre-merged first if `build`, `jobs`
+    sources at a time); seconds spent pre-merging."""
     sources = sources_for(target)
     seconds = (
-        build_pool(architecture, target, directory, budget, device, config, pool_seed)
+        build_pool(architecture, target, directory, budget, device, config, pool_seed, jobs)
         if build
         else 0.0
     )
@@ -314,8 +316,9 @@ def run_experiment(
     `pool_per_seed` builds (or reuses) the pool of seed s in `pool_dir/seed-s` under seed
     s; otherwise every seed shares the pool in `pool_dir`, built under `POOL_SEED`.
     With `jobs` > 1 the seeds run in that many worker processes at once, the torch
-    threads shared out between them (`immp_core.processes`); a shared pool is built
-    first, here, and a pool per seed by its seed's worker. Each seed computes what it
+    threads shared out between them (`immp_core.processes`); the shared pool (or the
+    first seed's) is pre-merged first, here, `jobs` sources at a time, and any other
+    seed's own pool by its seed's worker. Each seed computes what it
     would alone at the same thread count.
     `result.seeds` lists the seeds done so far; `on_seed_done` sees the result after
     each one (the command writes its folder then, so a run cut short keeps its seeds).
@@ -344,6 +347,7 @@ def run_experiment(
             device=target_device,
             config=config,
             splits=splits,
+            jobs=jobs,  # before any seed runs: the cores are the pool's
         )
         return pools[pool_seed], seconds
 

@@ -265,36 +265,26 @@ def _seed_in_process(task: SeedTask) -> SeedOutcome:
         config=task.config,
         splits=splits,
     )
-    outcome = _seed_outcome(
-        task.seed,
-        seed_pool,
-        splits,
-        sources_for(task.target),
-        task.budget,
-        task.granularities,
-        device,
-        f"{task.target}/{task.architecture}",
-        keep_plans=task.keep_plans,
-    )
-    outcome.pool_seconds = seconds
-    return outcome
+    return _seed_outcome(task, seed_pool, splits, device, seconds)
 
 
 def _seed_outcome(
-    seed: int,
+    task: SeedTask,
     seed_pool: SeedPool,
     splits: dict[str, Any],
-    sources: list[str],
-    budget: Budget,
-    granularities: Sequence[str],
     device: torch.device,
-    name: str,
-    *,
-    keep_plans: bool,
+    pool_seconds: float,
 ) -> SeedOutcome:
-    record = _Recorder(name, splits["test"], device, keep_plans=keep_plans)
-    _run_seed(seed, seed_pool, splits, sources, budget, granularities, device, record)
-    return SeedOutcome(seed, seed_pool.seed, record.runs, record.plans, seed_pool.source_val_ade)
+    """Every row of `task`'s seed on `seed_pool`, in this process."""
+    name = f"{task.target}/{task.architecture}"
+    record = _Recorder(name, splits["test"], device, keep_plans=task.keep_plans)
+    sources = sources_for(task.target)
+    _run_seed(
+        task.seed, seed_pool, splits, sources, task.budget, task.granularities, device, record
+    )
+    return SeedOutcome(
+        task.seed, seed_pool.seed, record.runs, record.plans, seed_pool.source_val_ade, pool_seconds
+    )
 
 
 def run_experiment(
@@ -327,7 +317,6 @@ def run_experiment(
     # The rate IMMP will use, so the reports say it even when the backbone chose it.
     budget = replace(budget, merge_lr=budget.merge_lr_for(architecture))
     splits = load_domain(target)
-    name = f"{target}/{architecture}"
     pools: dict[int, SeedPool] = {}
 
     def directory_of(pool_seed: int) -> Path:
@@ -376,23 +365,6 @@ def run_experiment(
         if on_seed_done is not None:
             on_seed_done(result)
 
-    if jobs == 1:
-        for seed in seeds:
-            seed_pool, seconds = pool_for(seed)
-            outcome = _seed_outcome(
-                seed,
-                seed_pool,
-                splits,
-                result.sources,
-                budget,
-                granularities,
-                target_device,
-                name,
-                keep_plans=seed == seeds[0],
-            )
-            outcome.pool_seconds = seconds  # 0 for a pool built or loaded before
-            absorb(outcome)
-        return result
     tasks = [
         SeedTask(
             target,
@@ -409,6 +381,11 @@ def run_experiment(
         )
         for seed in seeds
     ]
+    if jobs == 1:
+        for task in tasks:
+            seed_pool, seconds = pool_for(task.seed)  # 0 s for a pool built or loaded before
+            absorb(_seed_outcome(task, seed_pool, splits, target_device, seconds))
+        return result
     for outcome in map_in_processes(_seed_in_process, tasks, jobs):
         absorb(outcome)
     return result
